@@ -1,0 +1,697 @@
+"""Functional core: target constructions, a fused cross-entropy and readouts.
+
+Everything the modules in :mod:`hlgauss_torch.losses` do lives here once. Conventions:
+
+* bins are always the **last** dimension: logits and probabilities are ``(*batch, K)``;
+* scalar targets are ``(*batch)`` or ``(*batch, 1)`` (the layout of Stable-Baselines3);
+* computation happens in at least float32 (bf16/fp16 logits are upcast, autocast is
+  disabled inside), and losses are returned in that dtype;
+* targets never receive a gradient.
+
+References:
+    Farebrother et al. 2024, "Stop Regressing: Training Value Functions via Classification for
+    Scalable Deep RL", arXiv 2403.03950 (§3, Appendix A). Imani & White 2018, "Improving
+    Regression Performance with Distributional Losses" (HL-Gauss). Bellemare et al. 2017,
+    "A Distributional Perspective on Reinforcement Learning", arXiv 1707.06887 (C51).
+    Schrittwieser et al. 2020, "Mastering Atari, Go, Chess and Shogi by Planning with a Learned
+    Model", arXiv 1911.08265 (Two-Hot).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Literal
+
+import torch
+from torch import Tensor
+
+__all__ = [
+    "categorical_entropy",
+    "categorical_projection",
+    "cross_entropy_with_probs",
+    "expected_value",
+    "hl_gauss_loss",
+    "hl_gauss_probs",
+    "hl_gauss_window",
+    "out_of_support_fraction",
+    "probs_to_value",
+    "two_hot_loss",
+    "two_hot_probs",
+]
+
+Reduction = Literal["none", "mean", "sum"]
+OutOfRange = Literal["clip", "truncate"]
+NanPolicy = Literal["raise", "ignore"]
+
+_REDUCTIONS = ("none", "mean", "sum")
+_OUT_OF_RANGE = ("clip", "truncate")
+_NAN_POLICIES = ("raise", "ignore")
+_INV_SQRT2 = 1.0 / math.sqrt(2.0)
+# Standardised distance beyond which Gaussian bin masses are below float32 resolution.
+_WINDOW_SIGMAS = 6.0
+
+
+# --------------------------------------------------------------------------------------------
+# validation helpers
+# --------------------------------------------------------------------------------------------
+
+
+def check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
+    """Raises ``ValueError`` unless ``value`` is one of ``choices``."""
+    if value not in choices:
+        raise ValueError(f"{name} must be one of {', '.join(map(repr, choices))}; got {value!r}")
+
+
+def _eager() -> bool:
+    return not torch.compiler.is_compiling()
+
+
+def _compute_dtype(dtype: torch.dtype) -> torch.dtype:
+    if not dtype.is_floating_point:
+        return torch.float32
+    return torch.promote_types(dtype, torch.float32)
+
+
+def _as_batch(x: Tensor, batch: torch.Size, name: str, logits_name: str = "logits") -> Tensor:
+    """Returns ``x`` with shape ``batch``, accepting ``batch`` or ``batch + (1,)``."""
+    if x.shape == batch:
+        return x
+    if x.ndim == len(batch) + 1 and x.shape[-1] == 1 and x.shape[:-1] == batch:
+        return x.squeeze(-1)
+    raise ValueError(
+        f"{name} has shape {tuple(x.shape)} but {logits_name} of shape {(*batch, 'K')} need a "
+        f"{name} of shape {tuple(batch)} or {(*batch, 1)}: bins are the last dimension of "
+        f"{logits_name} and every other dimension must match {name} exactly (no broadcasting)"
+    )
+
+
+def _check_bins(x: Tensor, num_bins: int, name: str = "logits") -> None:
+    if x.ndim < 1:
+        raise ValueError(f"{name} must have at least 1 dimension (the bins), got a scalar")
+    if x.shape[-1] != num_bins:
+        raise ValueError(
+            f"{name} has {x.shape[-1]} entries in its last dimension (shape {tuple(x.shape)}) "
+            f"but the support has {num_bins} bins"
+        )
+
+
+def _check_no_nan(target: Tensor, name: str = "target") -> None:
+    if _eager() and bool(torch.isnan(target).any()):
+        n = int(torch.isnan(target).sum())
+        raise ValueError(
+            f"{name} contains {n} NaN value(s). Fix the source of the NaN, pass "
+            f"nan_policy='ignore' to leave those elements out of the loss, or "
+            f"validate_args=False to skip this check"
+        )
+
+
+def _prepare_mask(
+    batch: torch.Size, mask: Tensor | None, weight: Tensor | None
+) -> tuple[Tensor | None, Tensor | None]:
+    if mask is not None:
+        mask = _as_batch(mask, batch, "mask")
+        if mask.dtype != torch.bool:
+            raise TypeError(f"mask must be a bool tensor, got {mask.dtype}")
+    if weight is not None:
+        weight = _as_batch(weight, batch, "weight")
+    return mask, weight
+
+
+def _reduce(
+    loss: Tensor, reduction: str, weight: Tensor | None, mask: Tensor | None
+) -> Tensor:
+    if weight is not None:
+        w = weight.to(loss.dtype)
+        if mask is not None:
+            w = torch.where(mask, w, torch.zeros((), dtype=w.dtype, device=w.device))
+        loss = loss * w
+    if mask is not None:
+        loss = torch.where(mask, loss, torch.zeros((), dtype=loss.dtype, device=loss.device))
+    if reduction == "none":
+        return loss
+    if reduction == "sum":
+        return loss.sum()
+    if mask is not None:
+        return loss.sum() / mask.sum().clamp_min(1).to(loss.dtype)
+    return loss.mean()
+
+
+# --------------------------------------------------------------------------------------------
+# the fused cross-entropy
+# --------------------------------------------------------------------------------------------
+
+
+class _SoftTargetCrossEntropy(torch.autograd.Function):
+    """``CE(p, l) = logsumexp(l) - sum_i p_i l_i`` for rows of ``l`` with ``sum_i p_i = 1``.
+
+    ``p`` is either dense ``(N, K)`` (``index is None``) or sparse: weights ``(N, k)`` at
+    columns ``index (N, k)``. The backward is ``softmax(l) - p``, computed from the saved
+    logits and log-normaliser, so no log-probabilities are materialised in the forward.
+    """
+
+    @staticmethod
+    def forward(  # type: ignore[override]
+        ctx: Any, logits: Tensor, index: Tensor | None, weights: Tensor
+    ) -> Tensor:
+        lse = torch.logsumexp(logits, dim=-1)
+        if index is None:
+            dot = torch.linalg.vecdot(weights, logits)
+        else:
+            dot = (logits.gather(-1, index) * weights).sum(-1)
+        ctx.save_for_backward(logits, lse, index, weights)
+        return lse - dot
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor, None, None]:  # type: ignore[override]
+        logits, lse, index, weights = ctx.saved_tensors
+        g = torch.sub(logits, lse.unsqueeze(-1)).exp_()
+        if index is None:
+            g.sub_(weights)
+        else:
+            g.scatter_add_(-1, index, weights.neg())
+        g.mul_(grad.unsqueeze(-1))
+        return g, None, None
+
+
+def _cross_entropy_rows(logits: Tensor, index: Tensor | None, weights: Tensor) -> Tensor:
+    """Per-row cross-entropy on ``(*batch, K)`` logits; returns ``(*batch)``."""
+    batch = logits.shape[:-1]
+    k = logits.shape[-1]
+    flat = logits.reshape(-1, k)
+    w = weights.reshape(flat.shape[0], -1)
+    idx = None if index is None else index.reshape(flat.shape[0], -1)
+    return _SoftTargetCrossEntropy.apply(flat, idx, w).reshape(batch)
+
+
+# --------------------------------------------------------------------------------------------
+# HL-Gauss
+# --------------------------------------------------------------------------------------------
+
+
+def _gauss_bin_masses(x: Tensor) -> Tensor:
+    """Gaussian mass of each bin from standardised edges ``x (..., M + 1)``; ``(..., M)``.
+
+    Each bin is integrated from the side away from the mean, with ``erfc``, so tail masses keep
+    their relative precision instead of cancelling (``erf(b) - erf(a)`` loses it from about
+    4 sigma and underflows to 0 at about 6 sigma in float32).
+    """
+    tail = torch.special.erfc(x.abs() * _INV_SQRT2).mul_(0.5)  # P(Z > |x|)
+    a, b = x[..., :-1], x[..., 1:]
+    ta, tb = tail[..., :-1], tail[..., 1:]
+    above = ta - tb  # bin entirely above the mean (a >= 0)
+    below = tb - ta  # bin entirely below the mean (b <= 0)
+    inside = 1.0 - ta - tb  # the bin that holds the mean
+    mass = torch.where(a >= 0, above, torch.where(b <= 0, below, inside))
+    return mass.clamp_min_(0.0)
+
+
+def _log1mexp(u: Tensor) -> Tensor:
+    """``log(1 - exp(u))`` for ``u <= 0``, accurate on both sides of ``-log 2``."""
+    return torch.where(u > -math.log(2.0), torch.log(-torch.expm1(u)), torch.log1p(-torch.exp(u)))
+
+
+def _gauss_bin_log_masses(x: Tensor) -> Tensor:
+    """Log of :func:`_gauss_bin_masses`, finite wherever a bin's mass is representable."""
+    log_tail = torch.special.log_ndtr(-x.abs())
+    a, b = x[..., :-1], x[..., 1:]
+    la, lb = log_tail[..., :-1], log_tail[..., 1:]
+    up = a >= 0
+    near = torch.where(up, la, lb)
+    far = torch.where(up, lb, la)
+    same_side = up | (b <= 0)
+    diff = (far - near).clamp_max(0.0)
+    one_side = near + _log1mexp(diff)
+    straddle = torch.log1p(-(la.exp() + lb.exp()))
+    return torch.where(same_side, one_side, straddle)
+
+
+def _window_size(sigma: float, min_width: float, num_bins: int) -> int:
+    half = math.ceil(_WINDOW_SIGMAS * sigma / min_width)
+    return min(2 * half + 1, num_bins)
+
+
+def _truncation_bound(sigma: float, min_width: float, dtype: torch.dtype) -> float:
+    # Beyond this distance outside the support, a truncated Gaussian's mass on the support is
+    # one-hot on the end bin to the compute dtype's resolution (adjacent-bin ratio below the
+    # smallest subnormal), so clamping the target there changes nothing representable.
+    log_tiny = 745.0 if dtype == torch.float64 else 104.0
+    return (log_tiny * sigma / min_width + 1.0) * sigma
+
+
+def _hl_gauss_prepare(
+    target: Tensor,
+    edges: Tensor,
+    sigma: float,
+    out_of_range: str,
+    min_width: float,
+) -> Tensor:
+    lo, hi = edges[0], edges[-1]
+    if out_of_range == "clip":
+        return torch.clamp(target, lo, hi)
+    bound = _truncation_bound(sigma, min_width, target.dtype)
+    return torch.clamp(target, lo - bound, hi + bound)
+
+
+def _bin_index(y: Tensor, edges: Tensor) -> Tensor:
+    """Index of the bin holding each (clipped) ``y`` in ``[0, K - 1]``; NaN maps to 0."""
+    y = torch.nan_to_num(y, nan=0.0)
+    return torch.bucketize(y, edges[1:-1].contiguous(), right=True)
+
+
+def _hl_gauss_weights(x: Tensor, out_of_range: str) -> Tensor:
+    if out_of_range == "clip":
+        mass = _gauss_bin_masses(x)
+        return mass / mass.sum(-1, keepdim=True)
+    return torch.softmax(_gauss_bin_log_masses(x), dim=-1)
+
+
+def _min_width(edges: Tensor) -> float:
+    return float((edges[1:] - edges[:-1]).min())
+
+
+def hl_gauss_window(
+    target: Tensor,
+    edges: Tensor,
+    sigma: float,
+    *,
+    window: int | None = None,
+    out_of_range: OutOfRange = "clip",
+    min_width: float | None = None,
+) -> tuple[Tensor | None, Tensor]:
+    """HL-Gauss target probabilities restricted to a window of bins around each target.
+
+    The Gaussian's mass beyond 6 sigma (about 1e-9) is below float32 resolution, so only the
+    ``window = 2 ceil(6 sigma / w_min) + 1`` bins nearest to the target are computed and
+    renormalised; for ``window >= K`` the result is dense.
+
+    Args:
+        target: ``(*batch)`` targets in value units, finite or infinite.
+        edges: ``(K + 1,)`` increasing bin edges.
+        sigma: Gaussian standard deviation in value units (> 0).
+        window: Number of bins to compute; default from ``sigma`` and the narrowest bin.
+        out_of_range: ``"clip"`` or ``"truncate"``, see :func:`hl_gauss_probs`.
+        min_width: The narrowest bin's width, if known (saves a device sync).
+
+    Returns:
+        ``(index, probs)``: ``index (*batch, window)`` bin indices (``None`` when dense) and
+        ``probs (*batch, window)`` (or ``(*batch, K)``) summing to 1 along the last dimension.
+    """
+    num_bins = edges.numel() - 1
+    if min_width is None:
+        min_width = _min_width(edges)
+    if window is None:
+        window = _window_size(sigma, min_width, num_bins)
+    dtype = _compute_dtype(target.dtype)
+    y = _hl_gauss_prepare(target.detach().to(dtype), edges.to(dtype), sigma, out_of_range,
+                          min_width)
+    e = edges.to(dtype)
+    if window >= num_bins:
+        x = (e - y.unsqueeze(-1)) / sigma
+        return None, _hl_gauss_weights(x, out_of_range)
+    half = window // 2
+    start = (_bin_index(y, e) - half).clamp(0, num_bins - window)
+    offsets = torch.arange(window + 1, device=y.device)
+    cols = start.unsqueeze(-1) + offsets  # (*batch, window + 1) edge indices
+    x = (e[cols] - y.unsqueeze(-1)) / sigma
+    return cols[..., :-1], _hl_gauss_weights(x, out_of_range)
+
+
+def hl_gauss_probs(
+    target: Tensor,
+    edges: Tensor,
+    sigma: float,
+    *,
+    out_of_range: OutOfRange = "clip",
+) -> Tensor:
+    """HL-Gauss target distribution (paper §3.1, Imani & White 2018).
+
+    ``p_i = Phi((e_{i+1} - y) / sigma) - Phi((e_i - y) / sigma)``, renormalised over the
+    support. Finite, non-negative and summing to 1 for every finite or infinite target.
+
+    Args:
+        target: ``(*batch)`` targets ``y`` in value units.
+        edges: ``(K + 1,)`` increasing bin edges.
+        sigma: Standard deviation of the Gaussian in value units (> 0).
+        out_of_range: What a target outside ``[edges[0], edges[-1]]`` means. ``"clip"``
+            (default): it is clipped to the nearest end, so its distribution is the one of the
+            end value (half the mass in the end bin for ``sigma = 0.75`` bins). ``"truncate"``:
+            the paper's listing, the Gaussian at ``y`` renormalised over the support, which
+            tends to one-hot on the end bin as ``y`` moves away (computed in log space, so it
+            never turns into 0/0 as the listing does about 6 sigma out).
+
+    Returns:
+        ``(*batch, K)`` probabilities in at least float32.
+
+    Examples:
+        >>> import torch
+        >>> edges = torch.linspace(-1.0, 1.0, 5)
+        >>> p = hl_gauss_probs(torch.tensor([0.0, 1e30]), edges, sigma=0.375)
+        >>> p.sum(-1)
+        tensor([1., 1.])
+    """
+    check_choice("out_of_range", out_of_range, _OUT_OF_RANGE)
+    dtype = _compute_dtype(target.dtype)
+    min_width = _min_width(edges) if out_of_range == "truncate" else 1.0
+    e = edges.to(dtype)
+    y = _hl_gauss_prepare(target.detach().to(dtype), e, sigma, out_of_range, min_width)
+    return _hl_gauss_weights((e - y.unsqueeze(-1)) / sigma, out_of_range)
+
+
+def hl_gauss_loss(
+    logits: Tensor,
+    target: Tensor,
+    edges: Tensor,
+    sigma: float,
+    *,
+    reduction: Reduction = "mean",
+    weight: Tensor | None = None,
+    mask: Tensor | None = None,
+    out_of_range: OutOfRange = "clip",
+    nan_policy: NanPolicy = "raise",
+    validate_args: bool = True,
+    window: int | None = None,
+    min_width: float | None = None,
+) -> Tensor:
+    """HL-Gauss cross-entropy ``CE(p(y), logits)`` (paper §3.1, eq. 3.1).
+
+    A drop-in for ``F.mse_loss(value, target)``: a categorical head's logits are trained
+    towards a Gaussian of width ``sigma`` around each target, integrated over the bins.
+
+    Args:
+        logits: ``(*batch, K)`` unnormalised log-probabilities; any float dtype (bf16/fp16 are
+            computed in float32).
+        target: ``(*batch)`` or ``(*batch, 1)`` regression targets in value units.
+        edges: ``(K + 1,)`` increasing bin edges.
+        sigma: Gaussian standard deviation in value units (> 0).
+        reduction: ``"mean"`` (default), ``"sum"`` or ``"none"`` (shape ``(*batch)``).
+        weight: Optional ``(*batch)`` per-element weights (e.g. importance weights).
+        mask: Optional ``(*batch)`` bool; ``False`` elements contribute exactly 0 (selected
+            with ``where``, so a NaN there cannot leak) and ``"mean"`` divides by the number of
+            ``True`` elements (0 if none).
+        out_of_range: ``"clip"`` (default) or ``"truncate"``, see :func:`hl_gauss_probs`.
+        nan_policy: ``"raise"`` (default): a NaN target raises ``ValueError`` (checked in eager
+            mode only). ``"ignore"``: NaN targets are masked out.
+        validate_args: ``False`` skips the NaN check (which costs a device sync).
+        window: Bins computed per target (default: enough for 6 sigma on each side).
+        min_width: Narrowest bin width (default: computed from ``edges``).
+
+    Returns:
+        The loss in at least float32: a scalar, or ``(*batch)`` for ``reduction="none"``.
+
+    Examples:
+        >>> import torch
+        >>> edges = torch.linspace(-10.0, 10.0, 52)
+        >>> logits = torch.zeros(8, 51, requires_grad=True)
+        >>> loss = hl_gauss_loss(logits, torch.randn(8), edges, sigma=0.75 * 20 / 51)
+        >>> loss.backward()
+        >>> round(loss.item(), 4)  # log(51): a uniform prediction
+        3.9318
+    """
+    check_choice("reduction", reduction, _REDUCTIONS)
+    check_choice("out_of_range", out_of_range, _OUT_OF_RANGE)
+    check_choice("nan_policy", nan_policy, _NAN_POLICIES)
+    num_bins = edges.numel() - 1
+    _check_bins(logits, num_bins)
+    batch = logits.shape[:-1]
+    target = _as_batch(target, batch, "target").detach()
+    mask, weight = _prepare_mask(batch, mask, weight)
+    if nan_policy == "ignore":
+        finite = ~torch.isnan(target)
+        mask = finite if mask is None else mask & finite
+    elif validate_args:
+        _check_no_nan(target if mask is None else torch.where(mask, target, 0.0))
+    dtype = _compute_dtype(logits.dtype)
+    with torch.autocast(device_type=logits.device.type, enabled=False):
+        t = target.to(dtype)
+        if mask is not None:
+            t = torch.where(mask, t, torch.zeros((), dtype=dtype, device=t.device))
+        index, probs = hl_gauss_window(
+            t, edges, sigma, window=window, out_of_range=out_of_range, min_width=min_width
+        )
+        loss = _cross_entropy_rows(logits.to(dtype), index, probs)
+        return _reduce(loss, reduction, weight, mask)
+
+
+# --------------------------------------------------------------------------------------------
+# Two-Hot
+# --------------------------------------------------------------------------------------------
+
+
+def _two_hot_sparse(target: Tensor, locations: Tensor) -> tuple[Tensor, Tensor]:
+    """Indices ``(*batch, 2)`` and weights ``(*batch, 2)`` of the Two-Hot distribution."""
+    dtype = _compute_dtype(target.dtype)
+    z = locations.to(dtype)
+    k = z.numel()
+    y = torch.clamp(target.detach().to(dtype), z[0], z[-1])
+    lower = (torch.bucketize(torch.nan_to_num(y, nan=0.0), z, right=True) - 1).clamp(0, k - 2)
+    z_lo, z_hi = z[lower], z[lower + 1]
+    frac = ((y - z_lo) / (z_hi - z_lo)).clamp(0.0, 1.0)
+    index = torch.stack((lower, lower + 1), dim=-1)
+    weights = torch.stack((1.0 - frac, frac), dim=-1)
+    return index, weights
+
+
+def two_hot_probs(target: Tensor, locations: Tensor) -> Tensor:
+    """Two-Hot target distribution (paper §3.1, eq. 3.3 with the weights the right way round).
+
+    For ``z_i <= y <= z_{i+1}``: ``p_i = (z_{i+1} - y) / (z_{i+1} - z_i)`` and
+    ``p_{i+1} = (y - z_i) / (z_{i+1} - z_i)``, so ``sum_i p_i z_i = y`` exactly. Targets
+    outside ``[z_0, z_{K-1}]`` are clipped to the nearest end.
+
+    Args:
+        target: ``(*batch)`` targets in value units.
+        locations: ``(K,)`` increasing atoms.
+
+    Returns:
+        ``(*batch, K)`` probabilities.
+
+    Examples:
+        >>> import torch
+        >>> two_hot_probs(torch.tensor([0.25, 1.0]), torch.tensor([-1.0, 0.0, 1.0]))
+        tensor([[0.0000, 0.7500, 0.2500],
+                [0.0000, 0.0000, 1.0000]])
+    """
+    index, weights = _two_hot_sparse(target, locations)
+    out = torch.zeros((*target.shape, locations.numel()), dtype=weights.dtype,
+                      device=weights.device)
+    return out.scatter_add_(-1, index, weights)
+
+
+def two_hot_loss(
+    logits: Tensor,
+    target: Tensor,
+    locations: Tensor,
+    *,
+    reduction: Reduction = "mean",
+    weight: Tensor | None = None,
+    mask: Tensor | None = None,
+    nan_policy: NanPolicy = "raise",
+    validate_args: bool = True,
+) -> Tensor:
+    """Two-Hot cross-entropy (paper §3.1; MuZero's value loss).
+
+    Args:
+        logits: ``(*batch, K)`` logits over the atoms.
+        target: ``(*batch)`` or ``(*batch, 1)`` targets, clipped into ``[z_0, z_{K-1}]``.
+        locations: ``(K,)`` increasing atoms.
+        reduction, weight, mask, nan_policy, validate_args: As in :func:`hl_gauss_loss`.
+
+    Returns:
+        The loss in at least float32.
+
+    Examples:
+        >>> import torch
+        >>> z = torch.linspace(0.0, 1.0, 3)
+        >>> logits = torch.tensor([[0.0, 50.0, 50.0]])
+        >>> round(two_hot_loss(logits, torch.tensor([0.75]), z).item(), 4)  # -log(0.5)
+        0.6931
+    """
+    check_choice("reduction", reduction, _REDUCTIONS)
+    check_choice("nan_policy", nan_policy, _NAN_POLICIES)
+    _check_bins(logits, locations.numel())
+    batch = logits.shape[:-1]
+    target = _as_batch(target, batch, "target").detach()
+    mask, weight = _prepare_mask(batch, mask, weight)
+    if nan_policy == "ignore":
+        finite = ~torch.isnan(target)
+        mask = finite if mask is None else mask & finite
+    elif validate_args:
+        _check_no_nan(target if mask is None else torch.where(mask, target, 0.0))
+    dtype = _compute_dtype(logits.dtype)
+    with torch.autocast(device_type=logits.device.type, enabled=False):
+        t = target.to(dtype)
+        if mask is not None:
+            t = torch.where(mask, t, torch.zeros((), dtype=dtype, device=t.device))
+        index, weights = _two_hot_sparse(t, locations)
+        loss = _cross_entropy_rows(logits.to(dtype), index, weights)
+        return _reduce(loss, reduction, weight, mask)
+
+
+# --------------------------------------------------------------------------------------------
+# C51
+# --------------------------------------------------------------------------------------------
+
+
+def categorical_projection(
+    next_probs: Tensor,
+    rewards: Tensor,
+    discounts: Tensor | float,
+    dones: Tensor,
+    locations: Tensor,
+) -> Tensor:
+    """C51's projection of ``r + gamma (1 - done) Z'`` onto the atoms (paper eq. 3.4).
+
+    Each atom ``z_j`` of the next-state distribution moves to ``Tz_j = r + gamma (1 - d) z_j``
+    (clamped to ``[z_0, z_{K-1}]``) and its probability is split between the two atoms around
+    it by linear interpolation. Vectorised with two ``scatter_add`` calls along the atom
+    dimension: indices stay inside each row, mass is conserved when ``Tz`` lands exactly on
+    an atom, at both clamped ends and for terminal rows, and nothing leaves the device.
+
+    Args:
+        next_probs: ``(*batch, K)`` probabilities of the bootstrap distribution (e.g. of the
+            target network's greedy action).
+        rewards: ``(*batch)`` or ``(*batch, 1)`` rewards (n-step returns for n-step targets).
+        discounts: A float or ``(*batch)`` / ``(*batch, 1)`` per-sample discounts (e.g.
+            ``gamma ** n``).
+        dones: ``(*batch)`` or ``(*batch, 1)`` terminal flags (bool or 0/1 floats); a terminal
+            row's target is the projection of a point mass at its reward.
+        locations: ``(K,)`` increasing atoms.
+
+    Returns:
+        ``(*batch, K)`` target probabilities on the atoms, with no gradient.
+
+    Examples:
+        >>> import torch
+        >>> z = torch.tensor([0.0, 1.0, 2.0])
+        >>> q = torch.tensor([[0.0, 1.0, 0.0]])
+        >>> categorical_projection(q, torch.tensor([0.5]), 1.0, torch.tensor([False]), z)
+        tensor([[0.0000, 0.5000, 0.5000]])
+    """
+    k = locations.numel()
+    _check_bins(next_probs, k, "next_probs")
+    batch = next_probs.shape[:-1]
+    dtype = _compute_dtype(next_probs.dtype)
+    with torch.no_grad():
+        q = next_probs.detach().to(dtype)
+        r = _as_batch(rewards, batch, "rewards", "next_probs").to(dtype)
+        d = _as_batch(dones, batch, "dones", "next_probs").to(dtype)
+        if isinstance(discounts, Tensor) and discounts.ndim > 0:
+            g = _as_batch(discounts, batch, "discounts", "next_probs").to(dtype)
+        else:
+            g = torch.as_tensor(discounts, dtype=dtype, device=q.device)
+        z = locations.to(dtype)
+        tz = torch.clamp(r.unsqueeze(-1) + (g * (1.0 - d)).unsqueeze(-1) * z, z[0], z[-1])
+        lower = (torch.bucketize(tz, z, right=True) - 1).clamp(0, k - 2)
+        z_lo, z_hi = z[lower], z[lower + 1]
+        frac = ((tz - z_lo) / (z_hi - z_lo)).clamp(0.0, 1.0)
+        out = torch.zeros_like(q)
+        out.scatter_add_(-1, lower, q * (1.0 - frac))
+        out.scatter_add_(-1, lower + 1, q * frac)
+        return out
+
+
+def cross_entropy_with_probs(
+    logits: Tensor,
+    target_probs: Tensor,
+    *,
+    reduction: Reduction = "mean",
+    weight: Tensor | None = None,
+    mask: Tensor | None = None,
+) -> Tensor:
+    """``CE(p, logits) = -sum_i p_i log_softmax(logits)_i`` over the last dimension.
+
+    Unlike ``F.cross_entropy(logits, probs)``, which takes classes from dimension 1, this
+    always uses the last dimension, so ``(B, T, K)`` inputs give per-element losses. Target
+    rows must sum to 1 (e.g. from :func:`categorical_projection`); they get no gradient.
+
+    Args:
+        logits: ``(*batch, K)``.
+        target_probs: ``(*batch, K)``.
+        reduction, weight, mask: As in :func:`hl_gauss_loss`.
+
+    Examples:
+        >>> import torch
+        >>> p = torch.tensor([[0.5, 0.5]])
+        >>> round(cross_entropy_with_probs(torch.zeros(1, 2), p).item(), 4)
+        0.6931
+    """
+    check_choice("reduction", reduction, _REDUCTIONS)
+    if target_probs.shape != logits.shape:
+        raise ValueError(
+            f"target_probs has shape {tuple(target_probs.shape)} but logits have shape "
+            f"{tuple(logits.shape)}: they must be equal"
+        )
+    batch = logits.shape[:-1]
+    mask, weight = _prepare_mask(batch, mask, weight)
+    dtype = _compute_dtype(logits.dtype)
+    with torch.autocast(device_type=logits.device.type, enabled=False):
+        p = target_probs.detach().to(dtype)
+        if mask is not None:
+            p = torch.where(mask.unsqueeze(-1), p, torch.zeros((), dtype=dtype, device=p.device))
+        loss = _cross_entropy_rows(logits.to(dtype), None, p)
+        return _reduce(loss, reduction, weight, mask)
+
+
+# --------------------------------------------------------------------------------------------
+# readouts and diagnostics
+# --------------------------------------------------------------------------------------------
+
+
+def probs_to_value(probs: Tensor, centers: Tensor) -> Tensor:
+    """Expected value ``sum_i p_i c_i`` of ``(*batch, K)`` probabilities; returns ``(*batch)``.
+
+    Examples:
+        >>> import torch
+        >>> probs_to_value(torch.tensor([0.25, 0.75]), torch.tensor([0.0, 4.0]))
+        tensor(3.)
+    """
+    _check_bins(probs, centers.numel(), "probs")
+    dtype = _compute_dtype(probs.dtype)
+    return torch.matmul(probs.to(dtype), centers.to(dtype))
+
+
+def expected_value(logits: Tensor, centers: Tensor) -> Tensor:
+    """Expected value of ``softmax(logits)`` over ``centers``: ``(*batch, K) -> (*batch)``.
+
+    Computed in at least float32, differentiable with respect to the logits.
+
+    Examples:
+        >>> import torch
+        >>> expected_value(torch.zeros(3), torch.tensor([-1.0, 0.0, 4.0]))
+        tensor(1.)
+    """
+    _check_bins(logits, centers.numel())
+    dtype = _compute_dtype(logits.dtype)
+    probs = torch.softmax(logits.to(dtype), dim=-1)
+    return torch.matmul(probs, centers.to(dtype))
+
+
+def categorical_entropy(logits: Tensor) -> Tensor:
+    """Entropy (nats) of ``softmax(logits)`` over the last dimension: ``(*batch)``.
+
+    Examples:
+        >>> import torch
+        >>> round(categorical_entropy(torch.zeros(4)).item(), 4)  # log(4)
+        1.3863
+    """
+    dtype = _compute_dtype(logits.dtype)
+    logp = torch.log_softmax(logits.to(dtype), dim=-1)
+    return -(logp.exp() * logp).sum(-1)
+
+
+def out_of_support_fraction(
+    target: Tensor, min_value: float | Tensor, max_value: float | Tensor
+) -> Tensor:
+    """Fraction of targets strictly outside ``[min_value, max_value]``, as a 0-d tensor.
+
+    Does not synchronise with the device: log it with ``.item()`` when convenient. NaN
+    targets count as outside.
+
+    Examples:
+        >>> import torch
+        >>> out_of_support_fraction(torch.tensor([-2.0, 0.0, 0.5, 3.0]), -1.0, 1.0)
+        tensor(0.5000)
+    """
+    inside = (target >= min_value) & (target <= max_value)
+    return 1.0 - inside.float().mean()

@@ -1,0 +1,212 @@
+"""Bin geometry: uniform and custom supports, and helpers to choose a range.
+
+Two kinds of support appear in the paper (Farebrother et al. 2024, §3):
+
+* **edges** ``e_0 < ... < e_K`` of K histogram bins (HL-Gauss, §3.1), with bin centres
+  ``(e_i + e_{i+1}) / 2`` used for the readout;
+* **locations** (atoms) ``z_0 < ... < z_{K-1}`` (Two-Hot §3.1 and C51 §3.2), where the
+  readout is ``sum_i p_i z_i``.
+
+All tensors here are 1-D; the losses keep them as buffers.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor
+
+from .transforms import ValueTransform
+
+__all__ = [
+    "bin_centers",
+    "check_range",
+    "padded_range",
+    "return_range",
+    "transformed_edges",
+    "uniform_edges",
+    "uniform_locations",
+    "validate_support",
+]
+
+
+def check_range(min_value: float, max_value: float, num_bins: int) -> None:
+    """Raises ``ValueError`` unless ``min_value < max_value`` are finite and ``num_bins >= 2``."""
+    if isinstance(num_bins, bool) or not isinstance(num_bins, int):
+        raise TypeError(f"num_bins must be an int, got {type(num_bins).__name__}")
+    if num_bins < 2:
+        raise ValueError(f"num_bins must be an integer >= 2, got {num_bins}")
+    for name, v in (("min_value", min_value), ("max_value", max_value)):
+        if not isinstance(v, (int, float)) or isinstance(v, bool):
+            raise TypeError(f"{name} must be a Python number, got {type(v).__name__}")
+        if not math.isfinite(v):
+            raise ValueError(f"{name} must be finite, got {v}")
+    if not min_value < max_value:
+        raise ValueError(
+            f"min_value must be < max_value, got min_value={min_value}, max_value={max_value}"
+        )
+
+
+def validate_support(support: Tensor | Sequence[float], name: str = "support") -> Tensor:
+    """Checks a custom support and returns it as a 1-D float tensor.
+
+    Args:
+        support: Strictly increasing, finite values; at least 3 (for edges: 2 bins).
+        name: The argument name used in error messages.
+
+    Returns:
+        A 1-D floating tensor (float32 unless ``support`` already was floating point).
+    """
+    t = torch.as_tensor(support)
+    if not t.is_floating_point():
+        t = t.to(torch.float32)
+    if t.ndim != 1:
+        raise ValueError(f"{name} must be 1-D, got shape {tuple(t.shape)}")
+    if t.numel() < 3:
+        raise ValueError(f"{name} must have at least 3 entries, got {t.numel()}")
+    if not bool(torch.isfinite(t).all()):
+        raise ValueError(f"{name} must be finite")
+    if not bool((t[1:] > t[:-1]).all()):
+        raise ValueError(f"{name} must be strictly increasing")
+    return t.detach().clone()
+
+
+def uniform_edges(
+    min_value: float, max_value: float, num_bins: int, dtype: torch.dtype = torch.float32
+) -> Tensor:
+    """The ``num_bins + 1`` edges ``linspace(min_value, max_value, num_bins + 1)`` (Appendix A).
+
+    Examples:
+        >>> uniform_edges(0.0, 1.0, 4)
+        tensor([0.0000, 0.2500, 0.5000, 0.7500, 1.0000])
+    """
+    check_range(min_value, max_value, num_bins)
+    return torch.linspace(min_value, max_value, num_bins + 1, dtype=torch.float64).to(dtype)
+
+
+def uniform_locations(
+    min_value: float, max_value: float, num_bins: int, dtype: torch.dtype = torch.float32
+) -> Tensor:
+    """The ``num_bins`` atoms ``linspace(min_value, max_value, num_bins)`` (Two-Hot, C51).
+
+    Examples:
+        >>> uniform_locations(-1.0, 1.0, 5)
+        tensor([-1.0000, -0.5000,  0.0000,  0.5000,  1.0000])
+    """
+    check_range(min_value, max_value, num_bins)
+    return torch.linspace(min_value, max_value, num_bins, dtype=torch.float64).to(dtype)
+
+
+def bin_centers(edges: Tensor) -> Tensor:
+    """Centres ``(e_i + e_{i+1}) / 2`` of the bins with the given edges, shape ``(K,)``."""
+    return (edges[:-1] + edges[1:]) / 2
+
+
+def transformed_edges(
+    min_value: float,
+    max_value: float,
+    num_bins: int,
+    transform: ValueTransform,
+    dtype: torch.dtype = torch.float32,
+) -> Tensor:
+    """Edges uniform in a transformed space: ``transform.inverse(linspace(t(min), t(max), K+1))``.
+
+    With :class:`~hlgauss_torch.transforms.SymlogTransform` the bins are narrow near 0 and wide
+    for large magnitudes, a way to cover returns spanning orders of magnitude with few bins.
+
+    Examples:
+        >>> from hlgauss_torch.transforms import SymlogTransform
+        >>> e = transformed_edges(-100.0, 100.0, 4, SymlogTransform())
+        >>> [round(v, 3) for v in e.tolist()]
+        [-100.0, -9.05, 0.0, 9.05, 100.0]
+    """
+    check_range(min_value, max_value, num_bins)
+    lo = transform.forward(torch.tensor(float(min_value), dtype=torch.float64))
+    hi = transform.forward(torch.tensor(float(max_value), dtype=torch.float64))
+    grid = torch.linspace(float(lo), float(hi), num_bins + 1, dtype=torch.float64)
+    edges = transform.inverse(grid)
+    edges[0], edges[-1] = float(min_value), float(max_value)
+    return validate_support(edges.to(dtype), "transformed edges")
+
+
+def return_range(
+    reward_min: float, reward_max: float, gamma: float, horizon: int | None = None
+) -> tuple[float, float]:
+    """Bounds of the discounted return ``sum_t gamma^t r_t`` given per-step reward bounds.
+
+    Episodes may end at any step, so the range always contains 0:
+    ``[min(0, r_min S), max(0, r_max S)]`` with ``S = (1 - gamma^H) / (1 - gamma)``
+    (``1 / (1 - gamma)`` for an unbounded horizon ``H``).
+
+    Args:
+        reward_min: Smallest per-step reward.
+        reward_max: Largest per-step reward.
+        gamma: Discount in ``[0, 1]``; 1 requires a ``horizon``.
+        horizon: Maximum episode length, if known.
+
+    Returns:
+        ``(v_min, v_max)``. Widen it with :func:`padded_range` for HL-Gauss.
+
+    Examples:
+        >>> return_range(0.0, 1.0, 0.99)  # CartPole: +1 per step
+        (0.0, 100.0)
+        >>> return_range(-1.0, 1.0, 0.9, horizon=10)
+        (-6.513215599, 6.513215599)
+    """
+    if not reward_min <= reward_max:
+        raise ValueError(f"reward_min must be <= reward_max, got {reward_min} > {reward_max}")
+    if not 0.0 <= gamma <= 1.0:
+        raise ValueError(f"gamma must be in [0, 1], got {gamma}")
+    if horizon is not None and horizon < 1:
+        raise ValueError(f"horizon must be >= 1, got {horizon}")
+    if horizon is None:
+        if gamma >= 1.0:
+            raise ValueError("gamma = 1 needs a finite horizon")
+        scale = 1.0 / (1.0 - gamma)
+    elif gamma == 1.0:
+        scale = float(horizon)
+    else:
+        scale = (1.0 - gamma**horizon) / (1.0 - gamma)
+    lo, hi = min(0.0, reward_min * scale), max(0.0, reward_max * scale)
+    if lo == hi:
+        raise ValueError("rewards are all 0: the return range is a single point")
+    return round(lo, 12), round(hi, 12)
+
+
+def padded_range(
+    min_value: float,
+    max_value: float,
+    num_bins: int,
+    sigma_ratio: float = 0.75,
+    n_sigma: float = 5.0,
+) -> tuple[float, float]:
+    """Widens ``[min_value, max_value]`` so that it lies ``n_sigma`` sigmas inside the support.
+
+    HL-Gauss cannot represent values within about 1 sigma of the support's ends without bias:
+    the Gaussian's mass beyond the end is folded back (clipped) or cut off (truncated), which
+    pulls the readout inwards, by up to about 0.7 bins at the ends for ``sigma_ratio = 0.75``.
+    Padding the support by ``n_sigma`` sigmas on each side removes this for every value in the
+    original range (``n_sigma = 5`` leaves a bias below 1e-6 bins). The bin width becomes
+    ``(max - min) / (num_bins - 2 n_sigma sigma_ratio)``.
+
+    Returns:
+        ``(new_min, new_max)`` to pass with the same ``num_bins`` and ``sigma_ratio``.
+
+    Examples:
+        >>> padded_range(-10.0, 10.0, 51, sigma_ratio=0.75, n_sigma=5.0)
+        (-11.724137931, 11.724137931)
+    """
+    check_range(min_value, max_value, num_bins)
+    if sigma_ratio <= 0 or n_sigma < 0:
+        raise ValueError("sigma_ratio must be > 0 and n_sigma >= 0")
+    usable = num_bins - 2.0 * n_sigma * sigma_ratio
+    if usable <= 0:
+        raise ValueError(
+            f"num_bins={num_bins} is too small for a {n_sigma}-sigma margin at "
+            f"sigma_ratio={sigma_ratio}: use more than {2 * n_sigma * sigma_ratio:g} bins"
+        )
+    width = (max_value - min_value) / usable
+    margin = n_sigma * sigma_ratio * width
+    return round(min_value - margin, 9), round(max_value + margin, 9)
