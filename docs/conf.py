@@ -7,11 +7,11 @@ import sys
 
 sys.path.insert(0, os.path.abspath(".."))
 
-import hlgauss_torch  # noqa: E402
+import hlgauss_torch
 
 project = "hlgauss-torch"
 author = "hlgauss-torch developers"
-copyright = "2026, hlgauss-torch developers"  # noqa: A001
+copyright = "2026, hlgauss-torch developers"
 release = hlgauss_torch.__version__
 version = release
 

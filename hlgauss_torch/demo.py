@@ -37,10 +37,9 @@ LOSSES = {"hl_gauss": "HL-Gauss (cross-entropy)", "mse": "MSE (regression)"}
 
 
 def _run(loss: str, steps: int, seed: int, progress: bool) -> dict[str, Any]:
+    import gymnasium as gym
     from stable_baselines3.common.evaluation import evaluate_policy
     from stable_baselines3.common.monitor import Monitor
-
-    import gymnasium as gym
 
     from hlgauss_torch.sb3 import HLGaussDQN
 
@@ -94,8 +93,9 @@ def _plot(results: list[dict[str, Any]], path: Path) -> None:
             k = max(1, min(10, ret.size // 5))
             smooth = np.convolve(ret, np.ones(k) / k, mode="valid")
             color = "tab:blue" if loss == "hl_gauss" else "tab:orange"
-            ax.plot(r["steps"][k - 1 :], smooth, color=color, alpha=0.8,
-                    label=label if i == 0 else None)
+            ax.plot(
+                r["steps"][k - 1 :], smooth, color=color, alpha=0.8, label=label if i == 0 else None
+            )
     ax.set_xlabel("environment steps")
     ax.set_ylabel("episode return (moving average)")
     ax.set_title("DQN on CartPole-v1: HL-Gauss vs MSE")
@@ -107,8 +107,11 @@ def _plot(results: list[dict[str, Any]], path: Path) -> None:
 
 def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     """Runs the demo; returns the per-run results (also printed as a table)."""
-    parser = argparse.ArgumentParser(prog="python -m hlgauss_torch.demo", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="python -m hlgauss_torch.demo",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("--steps", type=int, default=2_000 if QUICK else 50_000)
     parser.add_argument("--seeds", type=int, nargs="+", default=[0] if QUICK else [0, 1])
     parser.add_argument("--plot", type=Path, default=Path("hlgauss_demo.png"))
@@ -117,7 +120,9 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     try:
         import stable_baselines3  # noqa: F401
     except ImportError as e:  # pragma: no cover - depends on the environment
-        raise SystemExit('The demo needs the extras: pip install "hlgauss-torch[sb3,examples]"') from e
+        raise SystemExit(
+            'The demo needs the extras: pip install "hlgauss-torch[sb3,examples]"'
+        ) from e
 
     results = []
     for seed in args.seeds:
@@ -126,19 +131,23 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
             results.append(_run(loss, args.steps, seed, progress=not args.no_progress))
 
     print()
-    print(f"| loss | seeds | greedy eval return | mean training-episode return | wall s |")
+    print("| loss | seeds | greedy eval return | mean training-episode return | wall s |")
     print("|---|---|---|---|---|")
     for loss, label in LOSSES.items():
         rs = [r for r in results if r["loss"] == loss]
         ev = np.array([r["eval_mean"] for r in rs])
         tr = np.array([r["train_mean"] for r in rs])
         wall = np.array([r["wall_s"] for r in rs])
-        print(f"| {label} | {len(rs)} | {ev.mean():.1f} (per seed: "
-              f"{', '.join(f'{v:.0f}' for v in ev)}) | {tr.mean():.1f} | {wall.mean():.0f} |")
+        print(
+            f"| {label} | {len(rs)} | {ev.mean():.1f} (per seed: "
+            f"{', '.join(f'{v:.0f}' for v in ev)}) | {tr.mean():.1f} | {wall.mean():.0f} |"
+        )
     _plot(results, args.plot)
     print(f"\nlearning curves saved to {args.plot}")
-    print("The mean training-episode return is the area under the learning curve: it separates"
-          " the losses at this budget better than the final greedy return, which saturates at 500.")
+    print(
+        "The mean training-episode return is the area under the learning curve: it separates"
+        " the losses at this budget better than the final greedy return, which saturates at 500."
+    )
     return results
 
 
