@@ -117,9 +117,7 @@ def _prepare_mask(
     return mask, weight
 
 
-def _reduce(
-    loss: Tensor, reduction: str, weight: Tensor | None, mask: Tensor | None
-) -> Tensor:
+def _reduce(loss: Tensor, reduction: str, weight: Tensor | None, mask: Tensor | None) -> Tensor:
     if weight is not None:
         w = weight.to(loss.dtype)
         if mask is not None:
@@ -303,8 +301,9 @@ def hl_gauss_window(
     if window is None:
         window = _window_size(sigma, min_width, num_bins)
     dtype = _compute_dtype(target.dtype)
-    y = _hl_gauss_prepare(target.detach().to(dtype), edges.to(dtype), sigma, out_of_range,
-                          min_width)
+    y = _hl_gauss_prepare(
+        target.detach().to(dtype), edges.to(dtype), sigma, out_of_range, min_width
+    )
     e = edges.to(dtype)
     if window >= num_bins:
         x = (e - y.unsqueeze(-1)) / sigma
@@ -335,7 +334,7 @@ def hl_gauss_probs(
         sigma: Standard deviation of the Gaussian in value units (> 0).
         out_of_range: What a target outside ``[edges[0], edges[-1]]`` means. ``"clip"``
             (default): it is clipped to the nearest end, so its distribution is the one of the
-            end value (half the mass in the end bin for ``sigma = 0.75`` bins). ``"truncate"``:
+            end value (82% of the mass in the end bin for ``sigma = 0.75`` bins). ``"truncate"``:
             the paper's listing, the Gaussian at ``y`` renormalised over the support, which
             tends to one-hot on the end bin as ``y`` moves away (computed in log space, so it
             never turns into 0/0 as the listing does about 6 sigma out).
@@ -473,8 +472,9 @@ def two_hot_probs(target: Tensor, locations: Tensor) -> Tensor:
                 [0.0000, 0.0000, 1.0000]])
     """
     index, weights = _two_hot_sparse(target, locations)
-    out = torch.zeros((*target.shape, locations.numel()), dtype=weights.dtype,
-                      device=weights.device)
+    out = torch.zeros(
+        (*target.shape, locations.numel()), dtype=weights.dtype, device=weights.device
+    )
     return out.scatter_add_(-1, index, weights)
 
 
@@ -495,7 +495,11 @@ def two_hot_loss(
         logits: ``(*batch, K)`` logits over the atoms.
         target: ``(*batch)`` or ``(*batch, 1)`` targets, clipped into ``[z_0, z_{K-1}]``.
         locations: ``(K,)`` increasing atoms.
-        reduction, weight, mask, nan_policy, validate_args: As in :func:`hl_gauss_loss`.
+        reduction: As in :func:`hl_gauss_loss`.
+        weight: As in :func:`hl_gauss_loss`.
+        mask: As in :func:`hl_gauss_loss`.
+        nan_policy: As in :func:`hl_gauss_loss`.
+        validate_args: As in :func:`hl_gauss_loss`.
 
     Returns:
         The loss in at least float32.
@@ -608,7 +612,9 @@ def cross_entropy_with_probs(
     Args:
         logits: ``(*batch, K)``.
         target_probs: ``(*batch, K)``.
-        reduction, weight, mask: As in :func:`hl_gauss_loss`.
+        reduction: As in :func:`hl_gauss_loss`.
+        weight: As in :func:`hl_gauss_loss`.
+        mask: As in :func:`hl_gauss_loss`.
 
     Examples:
         >>> import torch
@@ -648,7 +654,8 @@ def probs_to_value(probs: Tensor, centers: Tensor) -> Tensor:
     """
     _check_bins(probs, centers.numel(), "probs")
     dtype = _compute_dtype(probs.dtype)
-    return torch.matmul(probs.to(dtype), centers.to(dtype))
+    with torch.autocast(device_type=probs.device.type, enabled=False):
+        return torch.matmul(probs.to(dtype), centers.to(dtype))
 
 
 def expected_value(logits: Tensor, centers: Tensor) -> Tensor:
@@ -663,8 +670,9 @@ def expected_value(logits: Tensor, centers: Tensor) -> Tensor:
     """
     _check_bins(logits, centers.numel())
     dtype = _compute_dtype(logits.dtype)
-    probs = torch.softmax(logits.to(dtype), dim=-1)
-    return torch.matmul(probs, centers.to(dtype))
+    with torch.autocast(device_type=logits.device.type, enabled=False):
+        probs = torch.softmax(logits.to(dtype), dim=-1)
+        return torch.matmul(probs, centers.to(dtype))
 
 
 def categorical_entropy(logits: Tensor) -> Tensor:

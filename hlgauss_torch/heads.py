@@ -82,4 +82,5 @@ class CategoricalHead(nn.Module):
         return F.expected_value(self(x), self.centers)
 
     def extra_repr(self) -> str:
+        """The constructor arguments shown by ``repr``."""
         return f"n_outputs={self.n_outputs}, num_bins={self.num_bins}"

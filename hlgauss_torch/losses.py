@@ -14,7 +14,6 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 
-import torch
 from torch import Tensor, nn
 
 from . import functional as F
@@ -46,7 +45,14 @@ def _resolve_support(
             f"min_value, max_value and num_bins are required (or support= a 1-D tensor of {kind})"
         )
     check_range(min_value, max_value, num_bins)
-    return make(float(min_value), float(max_value), num_bins)
+    out = make(float(min_value), float(max_value), num_bins)
+    if not bool((out[1:] > out[:-1]).all()):
+        raise ValueError(
+            f"[{min_value}, {max_value}] is too narrow for {out.numel()} distinct {kind} in "
+            f"{out.dtype}: adjacent {kind} round to the same number; use fewer bins or a wider "
+            f"range"
+        )
+    return out
 
 
 class _CategoricalLoss(nn.Module):
@@ -208,6 +214,7 @@ class HLGaussLoss(_CategoricalLoss):
         return F.hl_gauss_probs(target, self.support, self.sigma, out_of_range=self.out_of_range)
 
     def extra_repr(self) -> str:
+        """The constructor arguments shown by ``repr``."""
         return (
             f"min_value={self.min_value:g}, max_value={self.max_value:g}, "
             f"num_bins={self.num_bins}, sigma={self.sigma:.6g}, reduction={self.reduction!r}, "
@@ -280,6 +287,7 @@ class TwoHotLoss(_CategoricalLoss):
         return F.two_hot_probs(target, self.support)
 
     def extra_repr(self) -> str:
+        """The constructor arguments shown by ``repr``."""
         return (
             f"min_value={self.min_value:g}, max_value={self.max_value:g}, "
             f"num_bins={self.num_bins}, reduction={self.reduction!r}"
@@ -334,6 +342,7 @@ class CategoricalProjection(nn.Module):
         return F.categorical_projection(next_probs, rewards, discounts, dones, self.atoms)
 
     def extra_repr(self) -> str:
+        """The constructor arguments shown by ``repr``."""
         return (
             f"min_value={float(self.atoms[0]):g}, max_value={float(self.atoms[-1]):g}, "
             f"num_bins={self.num_bins}"
@@ -400,6 +409,7 @@ class C51Loss(_CategoricalLoss):
         return F.two_hot_probs(target, self.support)
 
     def extra_repr(self) -> str:
+        """The constructor arguments shown by ``repr``."""
         return (
             f"min_value={self.min_value:g}, max_value={self.max_value:g}, "
             f"num_bins={self.num_bins}, reduction={self.reduction!r}"
