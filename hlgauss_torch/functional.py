@@ -253,7 +253,7 @@ def _hl_gauss_prepare(
 
 def _bin_index(y: Tensor, edges: Tensor) -> Tensor:
     """Index of the bin holding each (clipped) ``y`` in ``[0, K - 1]``; NaN maps to 0."""
-    y = torch.nan_to_num(y, nan=0.0)
+    y = torch.nan_to_num(y, nan=0.0).contiguous()
     return torch.bucketize(y, edges[1:-1].contiguous(), right=True)
 
 
@@ -443,7 +443,8 @@ def _two_hot_sparse(target: Tensor, locations: Tensor) -> tuple[Tensor, Tensor]:
     z = locations.to(dtype)
     k = z.numel()
     y = torch.clamp(target.detach().to(dtype), z[0], z[-1])
-    lower = (torch.bucketize(torch.nan_to_num(y, nan=0.0), z, right=True) - 1).clamp(0, k - 2)
+    y_idx = torch.nan_to_num(y, nan=0.0).contiguous()
+    lower = (torch.bucketize(y_idx, z, right=True) - 1).clamp(0, k - 2)
     z_lo, z_hi = z[lower], z[lower + 1]
     frac = ((y - z_lo) / (z_hi - z_lo)).clamp(0.0, 1.0)
     index = torch.stack((lower, lower + 1), dim=-1)
@@ -586,7 +587,7 @@ def categorical_projection(
             g = torch.as_tensor(discounts, dtype=dtype, device=q.device)
         z = locations.to(dtype)
         tz = torch.clamp(r.unsqueeze(-1) + (g * (1.0 - d)).unsqueeze(-1) * z, z[0], z[-1])
-        lower = (torch.bucketize(tz, z, right=True) - 1).clamp(0, k - 2)
+        lower = (torch.bucketize(tz.contiguous(), z, right=True) - 1).clamp(0, k - 2)
         z_lo, z_hi = z[lower], z[lower + 1]
         frac = ((tz - z_lo) / (z_hi - z_lo)).clamp(0.0, 1.0)
         out = torch.zeros_like(q)

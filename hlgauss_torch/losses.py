@@ -39,7 +39,7 @@ def _resolve_support(
             raise ValueError(
                 f"pass either min_value, max_value and num_bins or support={kind}, not both"
             )
-        return validate_support(support, "support")
+        return validate_support(support, "support", min_size=3 if kind == "bin edges" else 2)
     if min_value is None or max_value is None or num_bins is None:
         raise ValueError(
             f"min_value, max_value and num_bins are required (or support= a 1-D tensor of {kind})"

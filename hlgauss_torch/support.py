@@ -49,12 +49,15 @@ def check_range(min_value: float, max_value: float, num_bins: int) -> None:
         )
 
 
-def validate_support(support: Tensor | Sequence[float], name: str = "support") -> Tensor:
+def validate_support(
+    support: Tensor | Sequence[float], name: str = "support", min_size: int = 3
+) -> Tensor:
     """Checks a custom support and returns it as a 1-D float tensor.
 
     Args:
-        support: Strictly increasing, finite values; at least 3 (for edges: 2 bins).
+        support: Strictly increasing, finite values.
         name: The argument name used in error messages.
+        min_size: Fewest entries allowed: 3 for edges (2 bins), 2 for atoms.
 
     Returns:
         A 1-D floating tensor (float32 unless ``support`` already was floating point).
@@ -64,8 +67,8 @@ def validate_support(support: Tensor | Sequence[float], name: str = "support") -
         t = t.to(torch.float32)
     if t.ndim != 1:
         raise ValueError(f"{name} must be 1-D, got shape {tuple(t.shape)}")
-    if t.numel() < 3:
-        raise ValueError(f"{name} must have at least 3 entries, got {t.numel()}")
+    if t.numel() < min_size:
+        raise ValueError(f"{name} must have at least {min_size} entries, got {t.numel()}")
     if not bool(torch.isfinite(t).all()):
         raise ValueError(f"{name} must be finite")
     if not bool((t[1:] > t[:-1]).all()):

@@ -178,3 +178,13 @@ def test_head_errors() -> None:
         CategoricalHead(4, [0.0, 1.0], n_outputs=0)
     with pytest.raises(TypeError, match="centers"):
         CategoricalHead.for_loss(4, torch.nn.MSELoss())
+
+
+def test_two_atom_custom_support_is_allowed_for_atoms_only() -> None:
+    # Two atoms are a valid Two-Hot / C51 support (as num_bins=2 is); two edges are one bin.
+    loss = TwoHotLoss(support=[0.0, 1.0])
+    p = loss.transform_to_probs(torch.tensor([0.25]))
+    torch.testing.assert_close(p, torch.tensor([[0.75, 0.25]]))
+    assert CategoricalProjection(support=[0.0, 1.0]).num_bins == 2
+    with pytest.raises(ValueError, match="at least 3"):
+        HLGaussLoss(support=[0.0, 1.0])
