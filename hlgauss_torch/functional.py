@@ -322,6 +322,7 @@ def hl_gauss_probs(
     sigma: float,
     *,
     out_of_range: OutOfRange = "clip",
+    min_width: float | None = None,
 ) -> Tensor:
     """HL-Gauss target distribution (paper §3.1, Imani & White 2018).
 
@@ -338,6 +339,8 @@ def hl_gauss_probs(
             the paper's listing, the Gaussian at ``y`` renormalised over the support, which
             tends to one-hot on the end bin as ``y`` moves away (computed in log space, so it
             never turns into 0/0 as the listing does about 6 sigma out).
+        min_width: The narrowest bin's width, used by ``"truncate"`` (default: computed from
+            ``edges``, which costs a device sync; the modules pass it).
 
     Returns:
         ``(*batch, K)`` probabilities in at least float32.
@@ -351,7 +354,8 @@ def hl_gauss_probs(
     """
     check_choice("out_of_range", out_of_range, _OUT_OF_RANGE)
     dtype = _compute_dtype(target.dtype)
-    min_width = _min_width(edges) if out_of_range == "truncate" else 1.0
+    if min_width is None:
+        min_width = _min_width(edges) if out_of_range == "truncate" else 1.0
     e = edges.to(dtype)
     y = _hl_gauss_prepare(target.detach().to(dtype), e, sigma, out_of_range, min_width)
     return _hl_gauss_weights((e - y.unsqueeze(-1)) / sigma, out_of_range)

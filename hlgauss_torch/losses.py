@@ -211,7 +211,13 @@ class HLGaussLoss(_CategoricalLoss):
 
     def transform_to_probs(self, target: Tensor) -> Tensor:
         """HL-Gauss target distribution ``(*batch) -> (*batch, K)`` (paper Appendix A)."""
-        return F.hl_gauss_probs(target, self.support, self.sigma, out_of_range=self.out_of_range)
+        return F.hl_gauss_probs(
+            target,
+            self.support,
+            self.sigma,
+            out_of_range=self.out_of_range,
+            min_width=self._min_width,
+        )
 
     def extra_repr(self) -> str:
         """The constructor arguments shown by ``repr``."""
