@@ -1,0 +1,65 @@
+"""Stable-Baselines3 integration: ``HLGaussDQN``, ``HLGaussPPO``, ``HLGaussSAC``, policies.
+
+Needs the optional extra: ``pip install "hlgauss-torch[sb3]"`` (stable-baselines3 and
+gymnasium). See Farebrother et al. 2024, arXiv 2403.03950.
+
+Examples:
+    >>> from hlgauss_torch.sb3 import HLGaussDQN
+    >>> model = HLGaussDQN("MlpPolicy", "CartPole-v1", v_min=0.0, v_max=100.0, num_bins=51)
+"""
+
+try:
+    import gymnasium  # noqa: F401
+    import stable_baselines3  # noqa: F401
+except ImportError as e:  # pragma: no cover - exercised in a subprocess by the tests
+    raise ImportError(
+        "hlgauss_torch.sb3 needs stable-baselines3 and gymnasium, which are not installed "
+        f'({e}). Install them with: pip install "hlgauss-torch[sb3]"'
+    ) from e
+
+from .common import register_minatar_envs
+from .dqn import LOSSES, HLGaussDQN
+from .policies import (
+    CategoricalActorCriticCnnPolicy,
+    CategoricalActorCriticPolicy,
+    CategoricalCnnPolicy,
+    CategoricalDQNPolicy,
+    CategoricalMultiInputActorCriticPolicy,
+    CategoricalMultiInputPolicy,
+    CategoricalQNetwork,
+    CategoricalValueHead,
+    MinAtarCNN,
+    default_cnn_extractor,
+    make_centers,
+)
+from .ppo import HLGaussPPO
+from .sac import (
+    CategoricalContinuousCritic,
+    CategoricalSACCnnPolicy,
+    CategoricalSACMultiInputPolicy,
+    CategoricalSACPolicy,
+    HLGaussSAC,
+)
+
+__all__ = [
+    "LOSSES",
+    "CategoricalActorCriticCnnPolicy",
+    "CategoricalActorCriticPolicy",
+    "CategoricalCnnPolicy",
+    "CategoricalContinuousCritic",
+    "CategoricalDQNPolicy",
+    "CategoricalMultiInputActorCriticPolicy",
+    "CategoricalMultiInputPolicy",
+    "CategoricalQNetwork",
+    "CategoricalSACCnnPolicy",
+    "CategoricalSACMultiInputPolicy",
+    "CategoricalSACPolicy",
+    "CategoricalValueHead",
+    "HLGaussDQN",
+    "HLGaussPPO",
+    "HLGaussSAC",
+    "MinAtarCNN",
+    "default_cnn_extractor",
+    "make_centers",
+    "register_minatar_envs",
+]

@@ -1,0 +1,385 @@
+"""``HLGaussDQN``: SB3's DQN with a categorical Q-network trained by classification."""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar, Literal, TypeVar
+
+import torch as th
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.dqn import DQN
+from torch import nn
+from torch.nn import functional as torch_f
+
+from .. import functional as F
+from ..losses import C51Loss, HLGaussLoss, TwoHotLoss
+from .common import DEFAULT_SIGMA_RATIO, check_sigma, maybe_register_minatar, resolve_support
+from .policies import (
+    CategoricalCnnPolicy,
+    CategoricalDQNPolicy,
+    CategoricalMultiInputPolicy,
+    CategoricalQNetwork,
+    HeadType,
+)
+
+__all__ = ["LOSSES", "DQNLoss", "HLGaussDQN"]
+
+SelfHLGaussDQN = TypeVar("SelfHLGaussDQN", bound="HLGaussDQN")
+
+DQNLoss = Literal["hl_gauss", "two_hot", "c51", "mse", "huber", "mse_categorical"]
+LOSSES: tuple[str, ...] = ("hl_gauss", "two_hot", "c51", "mse", "huber", "mse_categorical")
+_HEAD_FOR_LOSS: dict[str, HeadType] = {
+    "hl_gauss": "histogram",
+    "mse_categorical": "histogram",
+    "two_hot": "atoms",
+    "c51": "atoms",
+    "mse": "scalar",
+    "huber": "scalar",
+}
+
+
+class HLGaussDQN(DQN):
+    """DQN whose Q-network is trained with a cross-entropy loss (Farebrother et al. 2024).
+
+    A subclass of SB3's ``DQN`` (``isinstance(model, DQN)`` holds) that accepts every ``DQN``
+    argument in the same place and overrides only the policy and :meth:`train`. The
+    Q-network (:class:`~hlgauss_torch.sb3.policies.CategoricalQNetwork`) outputs ``K``
+    logits per action; its ``forward`` returns the expected Q-values, so ``predict``,
+    epsilon-greedy exploration, ``evaluate_policy``, target-network updates, n-step replay,
+    vectorised environments and callbacks are SB3's own.
+
+    For each sampled transition the TD target ``y = r + gamma_n (1 - done) Q_target(s', a*)``
+    uses SB3's replay data as SB3 defines it: ``dones`` excludes time-limit truncations and
+    ``discounts`` carries ``gamma ** n`` for n-step returns. ``a*`` is the target network's
+    greedy action, or the online network's with ``double_q=True``. The target distribution
+    is built for that one action only. Losses:
+
+    * ``"hl_gauss"`` (default): cross-entropy against a Gaussian of width ``sigma`` around
+      ``y`` integrated over ``K`` bins with edges ``linspace(v_min, v_max, K + 1)`` (paper
+      §3.1; Imani & White 2018).
+    * ``"two_hot"``: cross-entropy against the Two-Hot distribution of ``y`` on ``K`` atoms
+      ``linspace(v_min, v_max, K)`` (paper §3.1; MuZero).
+    * ``"c51"``: cross-entropy against C51's projection of ``r + gamma_n (1 - done) Z'``
+      (paper §3.2, eq. 3.4; Bellemare et al. 2017), with ``Z'`` the target network's
+      distribution for ``a*``.
+    * ``"mse_categorical"``: MSE between the categorical head's expected value and ``y`` (the
+      paper's §5.1.1 ablation: the same network, trained by regression).
+    * ``"mse"`` and ``"huber"``: SB3's scalar Q-network and DQN maths; the support arguments
+      are unused except for the ``train/target_out_of_support`` diagnostic. With the same
+      seed, ``loss="huber"`` trains to exactly the parameters SB3's ``DQN`` does.
+
+    All six run through the same :meth:`train`, so comparisons are like for like.
+
+    Returns outside ``[v_min, v_max]``: targets are clipped into the support (HL-Gauss puts
+    the Gaussian's outside mass on the end bin, Two-Hot and C51 put it on the end atom), so
+    the network cannot represent Q-values outside it; the fraction of such targets is logged
+    as ``train/target_out_of_support``. Choose the range from the reward bounds with
+    :func:`hlgauss_torch.support.return_range` (e.g. ``(0, 100)`` for CartPole at
+    ``gamma=0.99``) and widen it with :func:`hlgauss_torch.support.padded_range`: HL-Gauss
+    reads values within about ``sigma`` of the ends out with a bias towards the inside.
+
+    Logged under ``train/`` (one device sync per :meth:`train` call, none per gradient step):
+    ``loss``, ``n_updates``, ``target_out_of_support`` (fraction of TD targets outside
+    ``[v_min, v_max]``) and, for the categorical losses, ``q_entropy`` (mean entropy in nats
+    of the predicted distribution for the taken action).
+
+    Args:
+        policy: ``"MlpPolicy"``, ``"CnnPolicy"`` (``NatureCNN`` for uint8 images of at least
+            36x36, :class:`~hlgauss_torch.sb3.policies.MinAtarCNN` for smaller ones such as
+            MinAtar), ``"MultiInputPolicy"`` or a policy class.
+        env: Environment or its id; ids ``"MinAtar/..."`` are registered on the fly.
+        learning_rate, buffer_size, learning_starts, batch_size, tau, gamma, train_freq,
+            gradient_steps, replay_buffer_class, replay_buffer_kwargs, optimize_memory_usage,
+            n_steps, target_update_interval, exploration_fraction, exploration_initial_eps,
+            exploration_final_eps, max_grad_norm, stats_window_size, tensorboard_log,
+            policy_kwargs, verbose, seed, device, _init_setup_model: As in SB3's ``DQN``,
+            same defaults.
+        loss: One of ``"hl_gauss"`` (default), ``"two_hot"``, ``"c51"``, ``"mse"``,
+            ``"huber"``, ``"mse_categorical"``.
+        v_min: Lower end of the support in return units (default -10, the paper's Atari
+            setup). May be given here or in ``policy_kwargs``, not differently in both.
+        v_max: Upper end of the support (default 10). Same rules.
+        num_bins: Number of bins / atoms ``K >= 2`` (default 51). Same rules.
+        sigma: HL-Gauss standard deviation in return units; default ``sigma_ratio`` times the
+            bin width ``(v_max - v_min) / num_bins``.
+        sigma_ratio: ``sigma / bin_width`` (default 0.75, the paper's Table 4: mass on about
+            6 bins). Only used by ``"hl_gauss"``.
+        double_q: Select ``a*`` with the online network and evaluate it with the target network
+            (van Hasselt et al. 2016). Default ``False`` (SB3's DQN).
+
+    Raises:
+        ValueError: At construction, for an unknown ``loss`` (naming the valid choices),
+            ``v_min >= v_max``, ``num_bins < 2``, a non-positive ``sigma``/``sigma_ratio`` or a
+            support given differently in ``policy_kwargs`` and as an argument.
+
+    References:
+        Farebrother et al. 2024, "Stop Regressing: Training Value Functions via Classification
+        for Scalable Deep RL", arXiv 2403.03950. Bellemare et al. 2017, arXiv 1707.06887.
+
+    Examples:
+        >>> from hlgauss_torch.sb3 import HLGaussDQN
+        >>> model = HLGaussDQN("MlpPolicy", "CartPole-v1", v_min=0.0, v_max=100.0, seed=0)
+        >>> model.q_net.forward_logits(model.q_net.obs_to_tensor(model.env.reset())[0]).shape
+        torch.Size([1, 2, 51])
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
+        "MlpPolicy": CategoricalDQNPolicy,
+        "CnnPolicy": CategoricalCnnPolicy,
+        "MultiInputPolicy": CategoricalMultiInputPolicy,
+    }
+    q_net: CategoricalQNetwork
+    q_net_target: CategoricalQNetwork
+    policy: CategoricalDQNPolicy
+
+    def __init__(
+        self,
+        policy: str | type[CategoricalDQNPolicy],
+        env: GymEnv | str,
+        learning_rate: float | Schedule = 1e-4,
+        buffer_size: int = 1_000_000,
+        learning_starts: int = 100,
+        batch_size: int = 32,
+        tau: float = 1.0,
+        gamma: float = 0.99,
+        train_freq: int | tuple[int, str] = 4,
+        gradient_steps: int = 1,
+        replay_buffer_class: type[ReplayBuffer] | None = None,
+        replay_buffer_kwargs: dict[str, Any] | None = None,
+        optimize_memory_usage: bool = False,
+        n_steps: int = 1,
+        target_update_interval: int = 10000,
+        exploration_fraction: float = 0.1,
+        exploration_initial_eps: float = 1.0,
+        exploration_final_eps: float = 0.05,
+        max_grad_norm: float = 10,
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        _init_setup_model: bool = True,
+        *,
+        loss: DQNLoss = "hl_gauss",
+        v_min: float | None = None,
+        v_max: float | None = None,
+        num_bins: int | None = None,
+        sigma: float | None = None,
+        sigma_ratio: float = DEFAULT_SIGMA_RATIO,
+        double_q: bool = False,
+    ) -> None:
+        # Validate before SB3 builds the environment, so bad arguments fail fast.
+        F.check_choice("loss", loss, LOSSES)
+        check_sigma(sigma, sigma_ratio)
+        kwargs, v_min_, v_max_, num_bins_ = resolve_support(policy_kwargs, v_min, v_max, num_bins)
+        head_type = _HEAD_FOR_LOSS[loss]
+        if kwargs.get("head_type", head_type) != head_type:
+            raise ValueError(
+                f"policy_kwargs['head_type']={kwargs['head_type']!r} does not fit "
+                f"loss={loss!r}, which needs head_type={head_type!r}; leave head_type out"
+            )
+        kwargs["head_type"] = head_type
+        if isinstance(policy, type) and not issubclass(policy, CategoricalDQNPolicy):
+            raise TypeError(
+                f"HLGaussDQN needs a CategoricalDQNPolicy (or a subclass), got {policy.__name__}"
+            )
+        maybe_register_minatar(env)
+        super().__init__(
+            policy,
+            env,
+            learning_rate=learning_rate,
+            buffer_size=buffer_size,
+            learning_starts=learning_starts,
+            batch_size=batch_size,
+            tau=tau,
+            gamma=gamma,
+            train_freq=train_freq,
+            gradient_steps=gradient_steps,
+            replay_buffer_class=replay_buffer_class,
+            replay_buffer_kwargs=replay_buffer_kwargs,
+            optimize_memory_usage=optimize_memory_usage,
+            n_steps=n_steps,
+            target_update_interval=target_update_interval,
+            exploration_fraction=exploration_fraction,
+            exploration_initial_eps=exploration_initial_eps,
+            exploration_final_eps=exploration_final_eps,
+            max_grad_norm=max_grad_norm,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            policy_kwargs=kwargs,
+            verbose=verbose,
+            seed=seed,
+            device=device,
+            _init_setup_model=False,
+        )
+        self.loss: DQNLoss = loss
+        self.v_min = v_min_
+        self.v_max = v_max_
+        self.num_bins = num_bins_
+        self.sigma = None if sigma is None else float(sigma)
+        self.sigma_ratio = float(sigma_ratio)
+        self.double_q = bool(double_q)
+        if _init_setup_model:
+            self._setup_model()
+
+    def _setup_model(self) -> None:
+        super()._setup_model()
+        if not isinstance(self.q_net, CategoricalQNetwork):
+            raise TypeError(
+                "HLGaussDQN needs a CategoricalDQNPolicy (or a subclass) whose q_net is a "
+                f"CategoricalQNetwork, got {type(self.policy).__name__}"
+            )
+        # Inside training the TD targets come from the network, so the losses' NaN check
+        # (validate_args=True) would only add a device sync (``bool(isnan(target).any())``)
+        # to every gradient step; validate_args=False skips it. A NaN target then gives a
+        # NaN loss, which SB3's logging shows in ``train/loss``.
+        self._loss_fn: nn.Module | None
+        if self.loss == "hl_gauss":
+            self._loss_fn = HLGaussLoss(
+                self.v_min,
+                self.v_max,
+                self.num_bins,
+                sigma=self.sigma,
+                sigma_ratio=self.sigma_ratio,
+                validate_args=False,
+            )
+        elif self.loss == "two_hot":
+            self._loss_fn = TwoHotLoss(self.v_min, self.v_max, self.num_bins, validate_args=False)
+        elif self.loss == "c51":
+            self._loss_fn = C51Loss(self.v_min, self.v_max, self.num_bins)
+        else:
+            self._loss_fn = None
+        if self._loss_fn is not None:
+            self._loss_fn = self._loss_fn.to(self.device)
+            centers = self._loss_fn.centers
+            if not th.allclose(centers, self.q_net.centers.to(centers.device)):
+                raise ValueError(
+                    f"the policy's support (head_type={self.q_net.head_type!r}) does not match "
+                    f"loss={self.loss!r}; a custom policy must build its centres with "
+                    "hlgauss_torch.sb3.policies.make_centers"
+                )
+
+    def train(self, gradient_steps: int, batch_size: int = 100) -> None:
+        """Runs ``gradient_steps`` updates on minibatches of ``batch_size`` replay samples."""
+        self.policy.set_training_mode(True)
+        self._update_learning_rate(self.policy.optimizer)
+        # Diagnostics are summed on the device: [loss, target_out_of_support, q_entropy].
+        stats = th.zeros(3, device=self.device)
+        for _ in range(gradient_steps):
+            replay_data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
+            # For n-step replay, discounts are gamma ** n (fewer steps at episode ends).
+            discounts = replay_data.discounts if replay_data.discounts is not None else self.gamma
+            loss, target_oos, entropy = self._loss(
+                replay_data.observations,
+                replay_data.actions,
+                replay_data.next_observations,
+                replay_data.rewards,
+                replay_data.dones,
+                discounts,
+            )
+            self.policy.optimizer.zero_grad()
+            loss.backward()
+            th.nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
+            self.policy.optimizer.step()
+            stats += th.stack((loss.detach(), target_oos, entropy))
+
+        self._n_updates += gradient_steps
+        mean_loss, oos, q_entropy = (stats / max(gradient_steps, 1)).tolist()  # the one sync
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        self.logger.record("train/loss", mean_loss)
+        self.logger.record("train/target_out_of_support", oos)
+        if self.q_net.is_categorical:
+            self.logger.record("train/q_entropy", q_entropy)
+
+    def _loss(
+        self,
+        observations: Any,
+        actions: th.Tensor,
+        next_observations: Any,
+        rewards: th.Tensor,
+        dones: th.Tensor,
+        discounts: th.Tensor | float,
+    ) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+        """Loss of one minibatch and its diagnostics (0-d tensors, no host sync).
+
+        Args:
+            observations: Batch of ``B`` observations (tensor or dict of tensors).
+            actions: ``(B, 1)`` actions taken.
+            next_observations: Batch of next observations.
+            rewards: ``(B, 1)`` (n-step) rewards.
+            dones: ``(B, 1)`` terminal flags, time-limit truncations excluded.
+            discounts: ``(B, 1)`` per-sample discounts or the float ``gamma``.
+
+        Returns:
+            ``(loss, fraction of TD targets outside [v_min, v_max], mean entropy)``; the
+            entropy is 0 for the scalar losses.
+        """
+        categorical = self.q_net.is_categorical
+        with th.no_grad():
+            if categorical:
+                next_logits = self.q_net_target.forward_logits(next_observations)  # (B, A, K)
+                next_probs = th.softmax(next_logits.float(), dim=-1)
+                next_q = next_probs @ self.q_net_target.centers  # (B, A)
+            else:
+                next_q = self.q_net_target(next_observations)
+            if self.double_q:
+                next_actions = self.q_net(next_observations).argmax(dim=1, keepdim=True)
+                next_value = next_q.gather(1, next_actions)  # (B, 1)
+            else:
+                next_value, next_actions = next_q.max(dim=1, keepdim=True)
+            not_done = 1.0 - dones
+            target_q = rewards + not_done * discounts * next_value  # (B, 1)
+            target_oos = F.out_of_support_fraction(target_q, self.v_min, self.v_max)
+            if self.loss == "c51":
+                k = self.num_bins
+                greedy = next_probs.gather(1, next_actions.unsqueeze(-1).expand(-1, 1, k))
+                target_probs = self._loss_fn.project(  # type: ignore[union-attr,operator]
+                    greedy.squeeze(1), rewards, discounts, dones
+                )
+
+        if not categorical:
+            current_q = self.q_net(observations).gather(1, actions.long())
+            if self.loss == "huber":
+                loss = torch_f.smooth_l1_loss(current_q, target_q)
+            else:
+                loss = torch_f.mse_loss(current_q, target_q)
+            return loss, target_oos, th.zeros((), device=target_oos.device)
+
+        logits = self.q_net.forward_logits(observations)  # (B, A, K)
+        index = actions.long().unsqueeze(-1).expand(-1, 1, logits.shape[-1])
+        current_logits = logits.gather(1, index).squeeze(1)  # (B, K)
+        if self.loss == "c51":
+            loss = self._loss_fn(current_logits, target_probs)  # type: ignore[misc]
+        elif self.loss == "mse_categorical":
+            current_q = self.q_net.q_values_from_logits(current_logits)  # (B,)
+            loss = torch_f.mse_loss(current_q, target_q.squeeze(-1))
+        else:
+            loss = self._loss_fn(current_logits, target_q)  # type: ignore[misc]
+        with th.no_grad():
+            entropy = F.categorical_entropy(current_logits).mean()
+        return loss, target_oos, entropy
+
+    def learn(
+        self: SelfHLGaussDQN,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 4,
+        tb_log_name: str = "HLGaussDQN",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfHLGaussDQN:
+        """Trains for ``total_timesteps`` environment steps; see SB3's ``DQN.learn``."""
+        return super().learn(
+            total_timesteps=total_timesteps,
+            callback=callback,
+            log_interval=log_interval,
+            tb_log_name=tb_log_name,
+            reset_num_timesteps=reset_num_timesteps,
+            progress_bar=progress_bar,
+        )
+
+    def _excluded_save_params(self) -> list[str]:
+        # The loss module is rebuilt from the saved hyper-parameters in _setup_model().
+        return [*super()._excluded_save_params(), "_loss_fn"]

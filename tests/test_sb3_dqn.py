@@ -1,0 +1,404 @@
+from __future__ import annotations
+
+import sys
+from collections.abc import Iterator
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+
+pytest.importorskip("stable_baselines3")
+
+from stable_baselines3 import DQN
+from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.monitor import Monitor
+from test_sb3_common import DictEnv, collecting_logger
+
+from hlgauss_torch import C51Loss, HLGaussLoss, TwoHotLoss
+from hlgauss_torch.sb3 import (
+    LOSSES,
+    CategoricalQNetwork,
+    HLGaussDQN,
+    MinAtarCNN,
+    register_minatar_envs,
+)
+
+CATEGORICAL = ["hl_gauss", "two_hot", "c51", "mse_categorical"]
+TINY: dict[str, Any] = dict(learning_starts=40, batch_size=16, buffer_size=1000, train_freq=4)
+SMALL_NET: dict[str, Any] = dict(net_arch=[32])
+
+
+@pytest.fixture(autouse=True)
+def one_thread() -> Iterator[None]:
+    """Small networks run fastest on one thread; more oversubscribe a shared 2-core runner."""
+    threads = th.get_num_threads()
+    th.set_num_threads(1)
+    yield
+    th.set_num_threads(threads)
+
+
+def tiny_dqn(env: Any = "CartPole-v1", **kwargs: Any) -> HLGaussDQN:
+    args: dict[str, Any] = dict(TINY, seed=0, v_min=0.0, v_max=50.0, num_bins=21)
+    args.setdefault("policy_kwargs", dict(SMALL_NET))
+    args.update(kwargs)
+    policy = args.pop("policy", "MlpPolicy")
+    return HLGaussDQN(policy, env, **args)
+
+
+# ---------------------------------------------------------------------------------------------
+# every loss and policy type learns a few hundred steps
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("loss", LOSSES)
+def test_every_loss_learns_with_nstep_and_two_envs(loss: str) -> None:
+    env = make_vec_env("CartPole-v1", n_envs=2, seed=0)
+    model = tiny_dqn(env, loss=loss, n_steps=3, double_q=loss in ("hl_gauss", "c51"))
+    logger, keys = collecting_logger()
+    model.set_logger(logger)
+    model.learn(300, log_interval=1)
+    assert model.num_timesteps >= 300
+    assert model.replay_buffer.n_steps == 3  # type: ignore[union-attr]
+    assert keys.values["train/n_updates"] > 0
+    assert np.isfinite(keys.values["train/loss"])
+    assert 0.0 <= keys.values["train/target_out_of_support"] <= 1.0
+    if loss in CATEGORICAL:
+        assert 0.0 < keys.values["train/q_entropy"] <= np.log(21) + 1e-4
+    else:
+        assert "train/q_entropy" not in keys.values
+    actions, _ = model.predict(env.reset(), deterministic=True)
+    assert actions.shape == (2,)
+
+
+def test_is_a_dqn_and_network_shapes() -> None:
+    model = tiny_dqn(num_bins=11)
+    assert isinstance(model, DQN)
+    assert isinstance(model.q_net, CategoricalQNetwork)
+    obs = th.randn(5, 4)
+    logits = model.q_net.forward_logits(obs)
+    assert logits.shape == (5, 2, 11)
+    q = model.q_net(obs)
+    assert q.shape == (5, 2)
+    expected = (logits.softmax(-1) * model.q_net.centers).sum(-1)
+    th.testing.assert_close(q, expected)
+    # bin centres of HL-Gauss are those of HLGaussLoss on the same range
+    th.testing.assert_close(model.q_net.centers, HLGaussLoss(0.0, 50.0, 11).centers)
+    assert model.policy.predict(obs.numpy(), deterministic=True)[0].tolist() == (
+        q.argmax(1).tolist()
+    )
+
+
+@pytest.mark.parametrize(("loss", "cls"), [("two_hot", TwoHotLoss), ("c51", C51Loss)])
+def test_atom_losses_use_atoms(loss: str, cls: type) -> None:
+    model = tiny_dqn(loss=loss, num_bins=11)
+    assert model.policy.q_net.head_type == "atoms"
+    th.testing.assert_close(model.q_net.centers, cls(0.0, 50.0, 11).centers)
+
+
+def test_scalar_losses_use_sb3_head() -> None:
+    model = tiny_dqn(loss="huber")
+    assert model.q_net.head_type == "scalar"
+    assert model.q_net(th.zeros(3, 4)).shape == (3, 2)
+    with pytest.raises(RuntimeError, match="no logits"):
+        model.q_net.forward_logits(th.zeros(3, 4))
+
+
+def test_cnn_policy_on_minatar_is_one_line() -> None:
+    pytest.importorskip("minatar")
+    model = HLGaussDQN("CnnPolicy", "MinAtar/Breakout-v1", learning_starts=40, seed=0)
+    assert isinstance(model.q_net.features_extractor, MinAtarCNN)
+    assert model.q_net.net_arch == []
+    model.learn(150)
+    obs = model.env.reset()  # type: ignore[union-attr]
+    assert obs.shape == (1, 10, 10, 4) and obs.dtype == bool
+    action, _ = model.predict(obs, deterministic=True)
+    assert action.shape == (1,)
+
+
+def test_minatar_cnn_layouts() -> None:
+    from gymnasium import spaces
+
+    last = MinAtarCNN(spaces.Box(0, 1, (10, 10, 10), dtype=bool))  # Seaquest: a tie
+    assert last.channels_last
+    first = MinAtarCNN(spaces.Box(0, 255, (4, 12, 12), dtype=np.uint8))
+    assert not first.channels_last
+    assert first(th.zeros(2, 4, 12, 12)).shape == (2, 128)
+    with pytest.raises(ValueError, match="3-D Box"):
+        MinAtarCNN(spaces.Box(0, 1, (4,)))
+
+
+def test_default_cnn_extractor() -> None:
+    from gymnasium import spaces
+    from stable_baselines3.common.torch_layers import NatureCNN
+
+    from hlgauss_torch.sb3 import default_cnn_extractor
+
+    assert default_cnn_extractor(spaces.Box(0, 255, (4, 84, 84), np.uint8)) is NatureCNN
+    assert default_cnn_extractor(spaces.Box(0, 255, (4, 20, 20), np.uint8)) is MinAtarCNN
+    assert default_cnn_extractor(spaces.Box(0, 1, (10, 10, 6), bool)) is MinAtarCNN
+
+
+def test_sb3_dqn_policy_is_rejected() -> None:
+    from stable_baselines3.dqn.policies import DQNPolicy
+
+    with pytest.raises(TypeError, match="CategoricalDQNPolicy"):
+        HLGaussDQN(DQNPolicy, "CartPole-v1")
+
+
+def test_minatar_cnn_with_plain_sb3_dqn() -> None:
+    pytest.importorskip("minatar")
+    register_minatar_envs()
+    model = DQN(
+        "CnnPolicy",
+        "MinAtar/Freeway-v1",
+        learning_starts=20,
+        buffer_size=500,
+        policy_kwargs=dict(features_extractor_class=MinAtarCNN, net_arch=[]),
+    )
+    model.learn(50)
+
+
+def test_multi_input_policy_on_dict_env() -> None:
+    env = make_vec_env(DictEnv, n_envs=2, seed=0)
+    model = tiny_dqn(env, policy="MultiInputPolicy", loss="c51")
+    model.learn(200)
+    action, _ = model.predict(env.reset(), deterministic=True)
+    assert action.shape == (2,)
+
+
+# ---------------------------------------------------------------------------------------------
+# the loss: compared with an independent computation
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("loss", CATEGORICAL)
+@pytest.mark.parametrize("double_q", [False, True])
+def test_loss_matches_reference(loss: str, double_q: bool) -> None:
+    model = tiny_dqn(loss=loss, num_bins=21, double_q=double_q)
+    # make online and target nets differ so that double_q matters
+    with th.no_grad():
+        for p in model.q_net_target.parameters():
+            p.add_(0.3 * th.randn_like(p))
+    gen = th.Generator().manual_seed(0)
+    b = 16
+    obs, next_obs = th.randn(b, 4, generator=gen), th.randn(b, 4, generator=gen)
+    actions = th.randint(0, 2, (b, 1), generator=gen)
+    rewards = th.rand(b, 1, generator=gen) * 3
+    dones = (th.rand(b, 1, generator=gen) < 0.3).float()
+    discounts = 0.99 ** th.randint(1, 4, (b, 1), generator=gen).float()  # n-step discounts
+    got, oos, entropy = model._loss(obs, actions, next_obs, rewards, dones, discounts)
+
+    centers = model.q_net.centers
+    with th.no_grad():
+        next_logits = model.q_net_target.forward_logits(next_obs)
+        next_q = (next_logits.softmax(-1) * centers).sum(-1)
+        selector = model.q_net(next_obs) if double_q else next_q
+        a_star = selector.argmax(1)
+        rows = th.arange(b)
+        target = rewards[:, 0] + (1 - dones[:, 0]) * discounts[:, 0] * next_q[rows, a_star]
+    logits = model.q_net.forward_logits(obs)[rows, actions[:, 0]]
+    if loss == "hl_gauss":
+        ref = HLGaussLoss(0.0, 50.0, 21)(logits, target)
+    elif loss == "two_hot":
+        ref = TwoHotLoss(0.0, 50.0, 21)(logits, target)
+    elif loss == "mse_categorical":
+        ref = ((logits.softmax(-1) * centers).sum(-1) - target).pow(2).mean()
+    else:
+        c51 = C51Loss(0.0, 50.0, 21)
+        p_next = next_logits.softmax(-1)[rows, a_star]
+        target_probs = c51.project(p_next, rewards, discounts, dones)
+        ref = c51(logits, target_probs)
+    th.testing.assert_close(got, ref)
+    th.testing.assert_close(oos, ((target < 0) | (target > 50)).float().mean())
+    probs = logits.softmax(-1)
+    th.testing.assert_close(entropy, -(probs * probs.log()).sum(-1).mean())
+
+
+def test_huber_reproduces_sb3_dqn_exactly() -> None:
+    """The scalar path is SB3's DQN maths: same seed, same parameters after training."""
+    kwargs: dict[str, Any] = dict(TINY, seed=0, policy_kwargs=dict(SMALL_NET), n_steps=2)
+    reference = DQN("MlpPolicy", "CartPole-v1", **kwargs)
+    reference.learn(300)
+    model = HLGaussDQN("MlpPolicy", "CartPole-v1", loss="huber", **kwargs)
+    model.learn(300)
+    ours = model.policy.state_dict()
+    for name, value in reference.policy.state_dict().items():
+        th.testing.assert_close(ours[name], value, rtol=0, atol=0)
+
+
+def test_terminal_targets_are_rewards() -> None:
+    model = tiny_dqn(loss="hl_gauss", num_bins=21)
+    obs = th.randn(8, 4)
+    actions = th.zeros(8, 1, dtype=th.long)
+    rewards = th.linspace(1.0, 40.0, 8).unsqueeze(-1)
+    got, _, _ = model._loss(obs, actions, obs, rewards, th.ones(8, 1), 0.99)
+    ref = HLGaussLoss(0.0, 50.0, 21)(model.q_net.forward_logits(obs)[:, 0], rewards)
+    th.testing.assert_close(got, ref)
+
+
+def test_no_host_sync_per_gradient_step(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Counts tensor-to-host conversions made from hlgauss_torch code during train()."""
+    model = tiny_dqn(loss="hl_gauss")
+    model.learn(100)  # fill the buffer
+    counts = {"n": 0}
+    for name in ("item", "tolist", "__bool__", "__float__", "__int__", "cpu", "numpy"):
+        original = getattr(th.Tensor, name)
+
+        def wrapper(self: th.Tensor, *args: Any, _orig: Any = original, **kw: Any) -> Any:
+            if "hlgauss_torch" in sys._getframe(1).f_code.co_filename:
+                counts["n"] += 1
+            return _orig(self, *args, **kw)
+
+        monkeypatch.setattr(th.Tensor, name, wrapper)
+    model.train(gradient_steps=2, batch_size=16)
+    few = counts["n"]
+    counts["n"] = 0
+    model.train(gradient_steps=20, batch_size=16)
+    assert counts["n"] == few <= 1
+
+
+# ---------------------------------------------------------------------------------------------
+# validation
+# ---------------------------------------------------------------------------------------------
+
+
+def test_unknown_loss_names_the_choices() -> None:
+    with pytest.raises(ValueError, match=r"hl_gauss.*two_hot.*c51.*mse.*huber.*mse_categorical"):
+        HLGaussDQN("MlpPolicy", "CartPole-v1", loss="cross_entropy")  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        dict(v_min=1.0, v_max=1.0),
+        dict(v_min=5.0, v_max=-5.0),
+        dict(num_bins=1),
+        dict(num_bins=2.5),
+        dict(sigma=-1.0),
+        dict(sigma_ratio=0.0),
+        dict(v_min=float("nan")),
+        dict(v_min=0.0, policy_kwargs=dict(v_min=1.0)),
+        dict(loss="c51", policy_kwargs=dict(head_type="histogram")),
+    ],
+)
+def test_bad_arguments_raise_value_error(kwargs: dict[str, Any]) -> None:
+    with pytest.raises(ValueError):
+        HLGaussDQN("MlpPolicy", "CartPole-v1", **kwargs)
+
+
+def test_support_from_policy_kwargs_and_defaults() -> None:
+    model = HLGaussDQN("MlpPolicy", "CartPole-v1", policy_kwargs=dict(v_min=-1.0, v_max=3.0))
+    assert (model.v_min, model.v_max, model.num_bins) == (-1.0, 3.0, 51)
+    assert model.q_net.centers[0] > -1.0 and model.q_net.centers[-1] < 3.0
+    default = HLGaussDQN("MlpPolicy", "CartPole-v1")
+    assert (default.v_min, default.v_max, default.num_bins, default.sigma_ratio) == (
+        -10.0,
+        10.0,
+        51,
+        0.75,
+    )
+    assert default.policy_kwargs["v_min"] == -10.0
+    assert default._loss_fn.sigma == pytest.approx(0.75 * 20 / 51)  # type: ignore[union-attr]
+
+
+# ---------------------------------------------------------------------------------------------
+# save / load, callbacks, evaluate_policy, progress bar, tensorboard
+# ---------------------------------------------------------------------------------------------
+
+
+# SB3 warns on load that n_steps is "ignored" for the saved NStepReplayBuffer, but the saved
+# replay_buffer_kwargs carry n_steps: the loaded buffer is n-step (asserted below). Plain DQN too.
+@pytest.mark.filterwarnings("ignore:`n_steps=2` is ignored")
+@pytest.mark.parametrize("loss", ["hl_gauss", "c51", "huber"])
+def test_save_load_round_trip(loss: str, tmp_path: Any) -> None:
+    model = tiny_dqn(
+        loss=loss, num_bins=17, v_min=-2.0, v_max=30.0, sigma=1.25, double_q=True, n_steps=2
+    )
+    model.learn(200)
+    obs = np.stack([model.observation_space.sample() for _ in range(32)])
+    before, _ = model.predict(obs, deterministic=True)
+    path = tmp_path / "model.zip"
+    model.save(path)
+    loaded = HLGaussDQN.load(path)
+    after, _ = loaded.predict(obs, deterministic=True)
+    np.testing.assert_array_equal(before, after)
+    for name in ("loss", "v_min", "v_max", "num_bins", "sigma", "sigma_ratio", "double_q"):
+        assert getattr(loaded, name) == getattr(model, name), name
+    assert loaded.n_steps == 2
+    assert loaded.q_net.head_type == model.q_net.head_type
+    if loss != "huber":
+        th.testing.assert_close(
+            loaded.q_net.forward_logits(th.as_tensor(obs)),
+            model.q_net.forward_logits(th.as_tensor(obs)),
+        )
+    if loss == "hl_gauss":
+        assert loaded._loss_fn.sigma == 1.25  # type: ignore[union-attr]
+    loaded.set_env(make_vec_env("CartPole-v1", n_envs=1))
+    loaded.learn(60, reset_num_timesteps=False)  # training resumes
+    assert loaded.replay_buffer.n_steps == 2  # type: ignore[union-attr]
+
+
+class CountingCallback(BaseCallback):
+    def __init__(self) -> None:
+        super().__init__()
+        self.calls = 0
+
+    def _on_step(self) -> bool:
+        self.calls += 1
+        return True
+
+
+def test_callbacks_evaluate_policy_and_progress_bar() -> None:
+    model = tiny_dqn()
+    counter = CountingCallback()
+    eval_cb = EvalCallback(Monitor(gym.make("CartPole-v1")), eval_freq=100, n_eval_episodes=2)
+    model.learn(200, callback=[counter, eval_cb], progress_bar=True)
+    assert counter.calls == 200
+    assert eval_cb.last_mean_reward > 0
+    mean, std = evaluate_policy(model, model.get_env(), n_eval_episodes=3)  # type: ignore[arg-type]
+    assert mean > 0 and std >= 0
+
+
+def test_tensorboard_logging(tmp_path: Any) -> None:
+    pytest.importorskip("tensorboard")
+    model = tiny_dqn(tensorboard_log=str(tmp_path))
+    model.learn(150, tb_log_name="run")
+    assert list(tmp_path.glob("run_*/events.out.tfevents.*"))
+
+
+# ---------------------------------------------------------------------------------------------
+# it learns
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.mark.slow
+def test_hlgauss_dqn_learns_cartpole() -> None:
+    """rl-zoo3's CartPole DQN settings, shortened; random play scores about 22."""
+    th.manual_seed(0)
+    model = HLGaussDQN(
+        "MlpPolicy",
+        "CartPole-v1",
+        loss="hl_gauss",
+        v_min=0.0,
+        v_max=100.0,
+        num_bins=51,
+        learning_rate=2.3e-3,
+        batch_size=64,
+        buffer_size=100_000,
+        learning_starts=1000,
+        gamma=0.99,
+        target_update_interval=10,
+        train_freq=256,
+        gradient_steps=128,
+        exploration_fraction=0.16,
+        exploration_final_eps=0.04,
+        policy_kwargs=dict(net_arch=[256, 256]),
+        seed=0,
+    )
+    model.learn(8_000)
+    mean, _ = evaluate_policy(model, Monitor(gym.make("CartPole-v1")), n_eval_episodes=10)
+    assert mean > 80, mean

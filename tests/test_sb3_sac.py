@@ -1,0 +1,92 @@
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+import pytest
+import torch as th
+
+pytest.importorskip("stable_baselines3")
+
+from stable_baselines3 import SAC
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.evaluation import evaluate_policy
+from test_sb3_common import DictEnv, collecting_logger
+
+from hlgauss_torch import HLGaussLoss
+from hlgauss_torch.sb3 import CategoricalContinuousCritic, HLGaussSAC
+
+
+@pytest.fixture(autouse=True)
+def one_thread() -> Iterator[None]:
+    threads = th.get_num_threads()
+    th.set_num_threads(1)
+    yield
+    th.set_num_threads(threads)
+
+
+def tiny_sac(env: Any = "Pendulum-v1", **kwargs: Any) -> HLGaussSAC:
+    args: dict[str, Any] = dict(
+        learning_starts=50, batch_size=16, buffer_size=1000, seed=0, v_min=-100.0, v_max=0.0
+    )
+    args.setdefault("policy_kwargs", dict(net_arch=[32]))
+    args.update(kwargs)
+    policy = args.pop("policy", "MlpPolicy")
+    return HLGaussSAC(policy, env, num_bins=21, **args)
+
+
+def test_is_a_sac_with_categorical_critics() -> None:
+    model = tiny_sac()
+    assert isinstance(model, SAC)
+    critic = model.critic
+    assert isinstance(critic, CategoricalContinuousCritic)
+    obs, actions = th.randn(5, 3), th.rand(5, 1) * 2 - 1
+    logits = critic.forward_logits(obs, actions)
+    assert len(logits) == 2 and logits[0].shape == (5, 21)
+    q = critic(obs, actions)
+    th.testing.assert_close(q[0], (logits[0].softmax(-1) * critic.centers).sum(-1, keepdim=True))
+    th.testing.assert_close(critic.q1_forward(obs, actions), q[0])
+    th.testing.assert_close(critic.centers, HLGaussLoss(-100.0, 0.0, 21).centers)
+    in_opt = {id(p) for g in critic.optimizer.param_groups for p in g["params"]}
+    assert in_opt == {id(p) for p in critic.parameters()}
+
+
+def test_learns_with_nstep_two_envs_and_logs() -> None:
+    model = tiny_sac(make_vec_env("Pendulum-v1", n_envs=2, seed=0), n_steps=3)
+    logger, keys = collecting_logger()
+    model.set_logger(logger)
+    model.learn(200, log_interval=1)
+    model.logger.dump()  # no episode has ended yet (Pendulum lasts 200 steps)
+    for key in ("critic_loss", "actor_loss", "ent_coef", "ent_coef_loss", "q_entropy"):
+        assert np.isfinite(keys.values[f"train/{key}"]), key
+    assert 0 <= keys.values["train/target_out_of_support"] <= 1
+
+
+def test_multi_input_fixed_ent_coef() -> None:
+    env = make_vec_env(lambda: DictEnv(continuous=True), n_envs=1, seed=0)
+    model = tiny_sac(env, policy="MultiInputPolicy", ent_coef=0.1, v_min=0.0, v_max=20.0)
+    model.learn(120)
+
+
+def test_save_load_round_trip(tmp_path: Any) -> None:
+    model = tiny_sac(sigma=3.0)
+    model.learn(120)
+    obs = np.stack([model.observation_space.sample() for _ in range(8)])
+    before, _ = model.predict(obs, deterministic=True)
+    model.save(tmp_path / "sac.zip")
+    loaded = HLGaussSAC.load(tmp_path / "sac.zip")
+    np.testing.assert_allclose(loaded.predict(obs, deterministic=True)[0], before)
+    for name in ("v_min", "v_max", "num_bins", "sigma", "sigma_ratio"):
+        assert getattr(loaded, name) == getattr(model, name), name
+    assert loaded._loss_fn.sigma == 3.0
+    assert evaluate_policy(loaded, make_vec_env("Pendulum-v1"), n_eval_episodes=1)[0] < 0
+
+
+def test_bad_arguments() -> None:
+    with pytest.raises(ValueError):
+        HLGaussSAC("MlpPolicy", "Pendulum-v1", v_min=0.0, v_max=0.0)
+    with pytest.raises(TypeError, match="CategoricalSACPolicy"):
+        from stable_baselines3.sac.policies import SACPolicy
+
+        HLGaussSAC(SACPolicy, "Pendulum-v1")
