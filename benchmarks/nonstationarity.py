@@ -9,7 +9,7 @@ classification losses do not.
 
 CIFAR-10 cannot be downloaded here: the inputs are scikit-learn's bundled 8x8 ``digits``
 images (1797 of them), which keeps the task a memorisation task of high-frequency targets, as
-in the paper. Budgets: full mode 2000 Adam steps (batch 512, lr 1e-3) per phase, 5 seeds;
+in the paper. Budgets: full mode 1500 Adam steps (batch 512, lr 1e-3) per phase, 5 seeds;
 the paper used 5000 steps and 30 seeds on CIFAR-10.
 
 Run: ``python -m benchmarks.nonstationarity [--quick]`` (resumable: finished (loss, seed)
@@ -113,7 +113,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--seeds", type=int, default=None)
     args = ap.parse_args(argv)
     quick = quick_mode(args.quick)
-    steps, batch = (60, 128) if quick else (2000, 512)
+    steps, batch = (60, 128) if quick else (1500, 512)
     seeds = range(args.seeds if args.seeds else (1 if quick else 5))
     torch.set_num_threads(1)
     store = RawStore("nonstationarity", quick)

@@ -1,0 +1,324 @@
+"""Value-based RL with classification losses (paper §4.1), at small scale on 2 CPU cores.
+
+``HLGaussDQN`` with ``loss`` in mse, huber, hl_gauss, two_hot and c51 — the same network body,
+optimiser, replay and exploration for every loss — on CartPole-v1 and four MinAtar games
+(Breakout, Asterix, Freeway, SpaceInvaders), 5 seeds each. Every training episode is logged.
+Reported: per-game learning curves, the area under the learning curve (mean return of all
+training episodes), the final greedy return (10 evaluation episodes), and the aggregate over
+games: the interquartile mean of min-max normalised final returns (0 = a random policy, 1 =
+the best run of any loss on that game) with 95 % stratified bootstrap confidence intervals,
+and the probability of improvement of HL-Gauss over MSE and over Huber (Agarwal et al. 2021).
+
+Hyper-parameters (the same for every loss): CartPole uses rl-zoo3's tuned DQN settings;
+MinAtar uses the paper's Appendix B values where they apply (Adam, batch 32, update every 4
+steps, 51 bins on [-10, 10] for MinAtar's small rewards, sigma / bin width 0.75, n-step 1,
+gamma 0.99) with a budget-scaled schedule (see ``MINATAR``). Budgets are far below the paper's
+(200M Atari frames): ``--quick`` runs a smoke test in about a minute; the full mode was sized
+to about an hour and a quarter on 2 cores. Two single-thread worker processes run in parallel.
+
+Run: ``python -m benchmarks.rl_compare [--quick] [--workers 2]``. Resumable: each finished
+(game, loss, seed) run is saved under ``results/rl_compare/raw`` and skipped next time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import time
+from typing import Any
+
+import numpy as np
+
+from benchmarks._common import RawStore, environment, progress, quick_mode, write_outputs
+from benchmarks.stats import iqm, probability_of_improvement, stratified_bootstrap_ci
+
+LOSSES = ("mse", "huber", "hl_gauss", "two_hot", "c51")
+GAMES = (
+    "CartPole-v1",
+    "MinAtar/Breakout-v1",
+    "MinAtar/Asterix-v1",
+    "MinAtar/Freeway-v1",
+    "MinAtar/SpaceInvaders-v1",
+)
+
+CARTPOLE: dict[str, Any] = dict(  # rl-zoo3 hyperparams/dqn.yml
+    policy="MlpPolicy",
+    learning_rate=2.3e-3,
+    batch_size=64,
+    buffer_size=100_000,
+    learning_starts=1000,
+    gamma=0.99,
+    target_update_interval=10,
+    train_freq=256,
+    gradient_steps=128,
+    exploration_fraction=0.16,
+    exploration_final_eps=0.04,
+    policy_kwargs=dict(net_arch=[256, 256]),
+    v_min=0.0,
+    v_max=100.0,
+    num_bins=51,
+)
+MINATAR: dict[str, Any] = dict(
+    policy="CnnPolicy",
+    learning_rate=2.5e-4,
+    batch_size=32,
+    buffer_size=100_000,
+    learning_starts=5000,
+    gamma=0.99,
+    target_update_interval=1000,
+    train_freq=4,
+    gradient_steps=1,
+    exploration_fraction=0.2,
+    exploration_final_eps=0.01,
+    optimize_memory_usage=False,
+    v_min=-10.0,
+    v_max=10.0,
+    num_bins=51,
+)
+FULL_STEPS = {"CartPole-v1": 50_000, "MinAtar": 50_000}
+QUICK_STEPS = {"CartPole-v1": 1_500, "MinAtar": 1_500}
+
+
+def config(game: str, quick: bool) -> tuple[dict[str, Any], int]:
+    cfg = dict(CARTPOLE if game.startswith("CartPole") else MINATAR)
+    steps = (QUICK_STEPS if quick else FULL_STEPS)[
+        "CartPole-v1" if "CartPole" in game else "MinAtar"
+    ]
+    if quick:
+        cfg.update(
+            learning_starts=200,
+            train_freq=16 if "CartPole" in game else 4,
+            gradient_steps=8 if "CartPole" in game else 1,
+            target_update_interval=100,
+        )
+    return cfg, steps
+
+
+def make_env(game: str) -> Any:
+    import gymnasium as gym
+
+    from hlgauss_torch.sb3.common import maybe_register_minatar
+
+    maybe_register_minatar(game)
+    return gym.make(game)
+
+
+def random_score(game: str, episodes: int, seed: int = 0) -> float:
+    env = make_env(game)
+    env.action_space.seed(seed)
+    total = []
+    for ep in range(episodes):
+        env.reset(seed=seed + ep)
+        done, ret = False, 0.0
+        while not done:
+            _, r, term, trunc, _ = env.step(env.action_space.sample())
+            ret += float(r)
+            done = term or trunc
+        total.append(ret)
+    return float(np.mean(total))
+
+
+def run_one(job: tuple[str, str, int, bool]) -> tuple[str, dict[str, Any]]:
+    game, loss, seed, quick = job
+    import torch
+    from stable_baselines3.common.evaluation import evaluate_policy
+    from stable_baselines3.common.monitor import Monitor
+
+    from hlgauss_torch.sb3 import HLGaussDQN
+
+    torch.set_num_threads(1)
+    cfg, steps = config(game, quick)
+    policy = cfg.pop("policy")
+    env = Monitor(make_env(game))
+    model = HLGaussDQN(policy, env, loss=loss, seed=seed, **cfg)
+    start = time.perf_counter()
+    model.learn(steps)
+    wall = time.perf_counter() - start
+    eval_env = Monitor(make_env(game))
+    eval_env.reset(seed=100_000 + seed)
+    mean, std = evaluate_policy(
+        model, eval_env, n_eval_episodes=3 if quick else 10, deterministic=True
+    )
+    returns = [float(r) for r in env.get_episode_rewards()]
+    ends = np.cumsum(env.get_episode_lengths()).tolist()
+    record = dict(
+        game=game,
+        loss=loss,
+        seed=seed,
+        steps=steps,
+        final_return=float(mean),
+        final_std=float(std),
+        auc=float(np.mean(returns)) if returns else 0.0,
+        episode_returns=returns,
+        episode_end_steps=ends,
+        wall_s=wall,
+        hyperparameters={k: str(v) for k, v in cfg.items()},
+    )
+    return f"{game.replace('/', '_')}__{loss}__{seed}", record
+
+
+def summarise(
+    records: list[dict[str, Any]], games: tuple[str, ...], randoms: dict[str, float], seeds: int
+) -> tuple[dict[str, Any], str]:
+    lines = ["# Value-based RL: DQN with classification losses (paper §4.1, small scale)", ""]
+    per_game: dict[str, dict[str, dict[str, float]]] = {}
+    for metric, title in (
+        ("auc", "Area under the learning curve (mean training-episode return)"),
+        ("final_return", "Final greedy return (10 episodes)"),
+    ):
+        lines += [
+            f"## {title}",
+            "",
+            "| game | " + " | ".join(LOSSES) + " |",
+            "|---|" + "---|" * len(LOSSES),
+        ]
+        for g in games:
+            cells = []
+            for lo in LOSSES:
+                v = np.array([r[metric] for r in records if r["game"] == g and r["loss"] == lo])
+                if v.size == 0:
+                    cells.append("—")
+                    continue
+                sem = v.std(ddof=1) / np.sqrt(v.size) if v.size > 1 else 0.0
+                per_game.setdefault(g, {}).setdefault(lo, {})[metric] = float(v.mean())
+                cells.append(f"{v.mean():.1f} ± {sem:.1f} (n={v.size})")
+            lines.append(f"| {g} | " + " | ".join(cells) + " |")
+        lines.append("")
+    # aggregate: normalised final returns, (runs, games) per loss
+    complete = [
+        g
+        for g in games
+        if all(
+            sum(1 for r in records if r["game"] == g and r["loss"] == lo) == seeds for lo in LOSSES
+        )
+    ]
+    agg: dict[str, Any] = {"games": complete, "random_scores": randoms}
+    if complete:
+        best = {g: max(r["final_return"] for r in records if r["game"] == g) for g in complete}
+
+        def scores(lo: str, metric: str = "final_return") -> np.ndarray:
+            cols = []
+            for g in complete:
+                v = sorted(
+                    (r["seed"], r[metric]) for r in records if r["game"] == g and r["loss"] == lo
+                )
+                hi = (
+                    best[g]
+                    if metric == "final_return"
+                    else max(r[metric] for r in records if r["game"] == g)
+                )
+                cols.append([(x - randoms[g]) / max(hi - randoms[g], 1e-8) for _, x in v])
+            return np.array(cols).T
+
+        lines += [
+            "## Aggregate over games",
+            "",
+            f"Min-max normalised (0 = random policy, 1 = best run on the game), "
+            f"{len(complete)} games × {seeds} seeds; IQM with 95 % stratified bootstrap CI.",
+            "",
+            "| loss | IQM final return | IQM AUC |",
+            "|---|---|---|",
+        ]
+        for lo in LOSSES:
+            f_est = stratified_bootstrap_ci(iqm, scores(lo), reps=2000)
+            a_est = stratified_bootstrap_ci(iqm, scores(lo, "auc"), reps=2000)
+            agg[lo] = {"iqm_final": f_est, "iqm_auc": a_est}
+            lines.append(
+                f"| {lo} | {f_est[0]:.3f} [{f_est[1]:.3f}, {f_est[2]:.3f}] | "
+                f"{a_est[0]:.3f} [{a_est[1]:.3f}, {a_est[2]:.3f}] |"
+            )
+        lines += ["", "| comparison | P(X > Y), final return | P(X > Y), AUC |", "|---|---|---|"]
+        for x, y in (
+            ("hl_gauss", "mse"),
+            ("hl_gauss", "huber"),
+            ("hl_gauss", "two_hot"),
+            ("hl_gauss", "c51"),
+        ):
+            pf = stratified_bootstrap_ci(
+                probability_of_improvement, scores(x), scores(y), reps=1000
+            )
+            pa = stratified_bootstrap_ci(
+                probability_of_improvement, scores(x, "auc"), scores(y, "auc"), reps=1000
+            )
+            agg[f"poi_{x}_vs_{y}"] = {"final": pf, "auc": pa}
+            lines.append(
+                f"| {x} > {y} | {pf[0]:.2f} [{pf[1]:.2f}, {pf[2]:.2f}] | "
+                f"{pa[0]:.2f} [{pa[1]:.2f}, {pa[2]:.2f}] |"
+            )
+    return {"per_game": per_game, "aggregate": agg}, "\n".join(lines) + "\n"
+
+
+def plot(records: list[dict[str, Any]], games: tuple[str, ...], path: Any) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(games), figsize=(3.6 * len(games), 3.0), squeeze=False)
+    for ax, g in zip(axes[0], games):
+        for lo in LOSSES:
+            runs = [r for r in records if r["game"] == g and r["loss"] == lo]
+            if not runs:
+                continue
+            grid = np.linspace(0, runs[0]["steps"], 50)
+            curves = []
+            for r in runs:
+                if not r["episode_returns"]:
+                    continue
+                ret = np.asarray(r["episode_returns"])
+                k = max(1, min(20, ret.size // 10))
+                smooth = np.convolve(ret, np.ones(k) / k, mode="same")
+                curves.append(np.interp(grid, r["episode_end_steps"], smooth))
+            if curves:
+                ax.plot(grid, np.mean(curves, 0), label=lo)
+        ax.set_title(g.replace("MinAtar/", ""), fontsize=10)
+        ax.set_xlabel("env steps")
+    axes[0][0].set_ylabel("training episode return")
+    axes[0][-1].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--seeds", type=int, default=None)
+    args = ap.parse_args(argv)
+    quick = quick_mode(args.quick)
+    games = GAMES[:2] if quick else GAMES
+    seeds = args.seeds or (1 if quick else 5)
+    store = RawStore("rl_compare", quick)
+    # seed-major order: an interrupted run still has every loss for the first seeds
+    jobs = [(g, lo, s, quick) for s in range(seeds) for g in games for lo in LOSSES]
+    todo = [j for j in jobs if not store.has(f"{j[0].replace('/', '_')}__{j[1]}__{j[2]}")]
+    start = time.perf_counter()
+    if todo:
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(args.workers, maxtasksperchild=1) as pool:
+            for key, rec in progress(
+                pool.imap_unordered(run_one, todo), total=len(todo), desc="rl runs"
+            ):
+                store.save(key, rec)
+    records = store.load_all()
+    randoms = {g: random_score(g, 3 if quick else 20) for g in games}
+    summary, table = summarise(records, games, randoms, seeds)
+    cfgs = {
+        g: {k: str(v) for k, v in config(g, quick)[0].items()} | {"steps": config(g, quick)[1]}
+        for g in games
+    }
+    payload = {
+        "config": {"games": games, "losses": LOSSES, "seeds": seeds, "per_game": cfgs},
+        "environment": environment(),
+        "summary": summary,
+        "runs": records,
+        "wall_s_this_invocation": time.perf_counter() - start,
+    }
+    stem = write_outputs("rl_compare", quick, payload, table)
+    plot(records, games, stem.with_suffix(".png"))
+    print(table)
+
+
+if __name__ == "__main__":
+    main()
