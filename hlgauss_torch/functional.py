@@ -19,6 +19,7 @@ References:
 
 from __future__ import annotations
 
+import contextlib
 import math
 from typing import Any, Literal
 
@@ -32,7 +33,6 @@ __all__ = [
     "expected_value",
     "hl_gauss_loss",
     "hl_gauss_probs",
-    "hl_gauss_window",
     "out_of_support_fraction",
     "probs_to_value",
     "two_hot_loss",
@@ -117,6 +117,25 @@ def _prepare_mask(
     return mask, weight
 
 
+def _prepare_target(
+    target: Tensor,
+    batch: torch.Size,
+    mask: Tensor | None,
+    weight: Tensor | None,
+    nan_policy: str,
+    validate_args: bool,
+) -> tuple[Tensor, Tensor | None, Tensor | None]:
+    """Shapes ``target``/``mask``/``weight`` to ``batch`` and applies the NaN policy."""
+    target = _as_batch(target, batch, "target").detach()
+    mask, weight = _prepare_mask(batch, mask, weight)
+    if nan_policy == "ignore":
+        finite = ~torch.isnan(target)
+        mask = finite if mask is None else mask & finite
+    elif validate_args:
+        _check_no_nan(target if mask is None else torch.where(mask, target, 0.0))
+    return target, mask, weight
+
+
 def _reduce(loss: Tensor, reduction: str, weight: Tensor | None, mask: Tensor | None) -> Tensor:
     if weight is not None:
         w = weight.to(loss.dtype)
@@ -138,48 +157,133 @@ def _reduce(loss: Tensor, reduction: str, weight: Tensor | None, mask: Tensor | 
 # the fused cross-entropy
 # --------------------------------------------------------------------------------------------
 
+#: Below this many logits (rows x bins) the loss is dispatch-bound: a dense target and PyTorch's
+#: native ``log_softmax`` autograd take the fewest ops. Above it the window path wins on memory
+#: traffic. Measured in ``benchmarks/loss_speed.py``; it changes speed only, never results.
+DENSE_MAX_LOGITS = 64 * 1024
+_SCATTER_CHUNK_FRACTION = 16  # the backward's int64 window index stays <= 1/8 of the logits
 
-class _SoftTargetCrossEntropy(torch.autograd.Function):
-    """``CE(p, l) = logsumexp(l) - sum_i p_i l_i`` for rows of ``l`` with ``sum_i p_i = 1``.
 
-    ``p`` is either dense ``(N, K)`` (``index is None``) or sparse: weights ``(N, k)`` at
-    columns ``index (N, k)``. The backward is ``softmax(l) - p``, computed from the saved
-    logits and log-normaliser, so no log-probabilities are materialised in the forward.
+def _no_autocast(device_type: str) -> contextlib.AbstractContextManager[Any]:
+    """Disables autocast inside the loss (computations stay in >= float32) when it is on."""
+    if torch.is_autocast_enabled(device_type):
+        return torch.autocast(device_type=device_type, enabled=False)
+    return contextlib.nullcontext()
+
+
+class _WindowCrossEntropy(torch.autograd.Function):
+    """``sum_{n, j} nw[n, j] * log_softmax(l)[n, start[n] + j]`` (or one value per row).
+
+    ``nw = -r_n p_n`` holds the target probabilities of a window of ``k`` adjacent bins per row,
+    pre-multiplied by the reduction's row factors ``r_n`` (``1/N`` for a mean). Forward: one
+    ``log_softmax`` whose window is read as ``N`` contiguous runs of the flattened log-probs
+    (``unfold`` view + ``index_select``) and a ``dot``; the log-probs are freed on return.
+    Backward: ``r_n softmax(l_n) + nw_n`` (``softmax - p`` per row), recomputed from the saved
+    logits and written with a chunked ``scatter_add_``; nothing saved is modified, so
+    ``retain_graph=True`` and ``gradcheck`` work. Peak extra memory is about one copy of the
+    logits.
     """
 
     @staticmethod
     def forward(  # type: ignore[override]
-        ctx: Any, logits: Tensor, index: Tensor | None, weights: Tensor
+        ctx: Any, logits: Tensor, start: Tensor, nw: Tensor, scale: float | None, per_row: bool
     ) -> Tensor:
-        lse = torch.logsumexp(logits, dim=-1)
-        if index is None:
-            dot = torch.linalg.vecdot(weights, logits)
-        else:
-            dot = (logits.gather(-1, index) * weights).sum(-1)
-        ctx.save_for_backward(logits, lse, index, weights)
-        return lse - dot
+        n, k = nw.shape
+        num_bins = logits.shape[1]
+        flat_start = torch.arange(0, n * num_bins, num_bins, device=start.device).add_(start)
+        logp = torch.log_softmax(logits, dim=-1)
+        win = logp.view(-1).unfold(0, k, 1).index_select(0, flat_start)
+        del logp
+        out = (win * nw).sum(-1) if per_row else torch.dot(win.view(-1), nw.view(-1))
+        ctx.save_for_backward(logits, start, nw)
+        ctx.scale, ctx.per_row = scale, per_row
+        return out
 
     @staticmethod
     @torch.autograd.function.once_differentiable
-    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor, None, None]:  # type: ignore[override]
-        logits, lse, index, weights = ctx.saved_tensors
-        g = torch.sub(logits, lse.unsqueeze(-1)).exp_()
-        if index is None:
-            g.sub_(weights)
+    def backward(  # type: ignore[override]
+        ctx: Any, g: Tensor
+    ) -> tuple[Tensor, None, None, None, None]:
+        logits, start, nw = ctx.saved_tensors
+        n, k = nw.shape
+        grad = torch.softmax(logits, dim=-1)
+        if ctx.per_row:
+            g = g.unsqueeze(-1)
+            grad.mul_(g)
+        elif ctx.scale is not None:
+            grad.mul_(g * ctx.scale)
+        else:  # row factors r_n = -sum_j nw[n, j] (the target rows sum to 1)
+            grad.mul_(nw.sum(-1, keepdim=True).neg_().mul_(g))
+        nwg = nw * g
+        cols = torch.arange(k, device=grad.device)
+        chunk = max(1024, grad.numel() // (_SCATTER_CHUNK_FRACTION * k))
+        for r0 in range(0, n, chunk):
+            idx = start[r0 : r0 + chunk].unsqueeze(-1) + cols
+            grad[r0 : r0 + chunk].scatter_add_(1, idx, nwg[r0 : r0 + chunk])
+            del idx
+        return grad, None, None, None, None
+
+
+class _Folded:
+    """A reduction folded into the target: ``loss = sum_n r_n CE_n`` (or per row for "none")."""
+
+    __slots__ = ("per_row", "rows", "scale")
+
+    def __init__(
+        self,
+        n: int,
+        reduction: str,
+        weight: Tensor | None,
+        mask: Tensor | None,
+        dtype: torch.dtype,
+    ) -> None:
+        self.per_row = reduction == "none"
+        self.scale: float | None = None
+        self.rows: Tensor | None = None
+        if self.per_row:
+            return
+        if weight is None and mask is None:
+            self.scale = 1.0 / max(n, 1) if reduction == "mean" else 1.0
+            return
+        if weight is not None:
+            r = weight.reshape(-1).to(dtype)
         else:
-            g.scatter_add_(-1, index, weights.neg())
-        g.mul_(grad.unsqueeze(-1))
-        return g, None, None
+            r = torch.ones(n, dtype=dtype, device=mask.device)  # type: ignore[union-attr]
+        if mask is not None:
+            m = mask.reshape(-1)
+            r = torch.where(m, r, torch.zeros((), dtype=dtype, device=r.device))
+            if reduction == "mean":
+                r = r / m.sum().clamp_min(1).to(dtype)
+        elif reduction == "mean":
+            r = r / max(n, 1)
+        self.rows = r
+
+    def scaled(self, p: Tensor, inplace: bool = True) -> Tensor:
+        """``-r_n p_n`` (``-p`` for per-row output); in place when ``p`` is a temporary."""
+        if self.per_row:
+            factor: Tensor | float = -1.0
+        elif self.scale is not None:
+            factor = -self.scale
+        else:
+            factor = self.rows.neg().unsqueeze(-1)  # type: ignore[union-attr]
+        return p.mul_(factor) if inplace else p * factor
 
 
-def _cross_entropy_rows(logits: Tensor, index: Tensor | None, weights: Tensor) -> Tensor:
-    """Per-row cross-entropy on ``(*batch, K)`` logits; returns ``(*batch)``."""
-    batch = logits.shape[:-1]
-    k = logits.shape[-1]
-    flat = logits.reshape(-1, k)
-    w = weights.reshape(flat.shape[0], -1)
-    idx = None if index is None else index.reshape(flat.shape[0], -1)
-    return _SoftTargetCrossEntropy.apply(flat, idx, w).reshape(batch)
+def _dense_cross_entropy(flat: Tensor, p: Tensor, fold: _Folded, inplace: bool = True) -> Tensor:
+    """``CE`` with a dense ``(N, K)`` target through native autograd (log_softmax + dot)."""
+    logp = torch.log_softmax(flat, dim=-1)
+    nw = fold.scaled(p, inplace)
+    if fold.per_row:
+        return torch.linalg.vecdot(logp, nw)
+    return torch.dot(logp.view(-1), nw.view(-1))
+
+
+def _finish(
+    out: Tensor, batch: torch.Size, fold: _Folded, weight: Tensor | None, mask: Tensor | None
+) -> Tensor:
+    if not fold.per_row:
+        return out
+    return _reduce(out.reshape(batch), "none", weight, mask)
 
 
 # --------------------------------------------------------------------------------------------
@@ -268,52 +372,59 @@ def _min_width(edges: Tensor) -> float:
     return float((edges[1:] - edges[:-1]).min())
 
 
-def hl_gauss_window(
-    target: Tensor,
-    edges: Tensor,
-    sigma: float,
-    *,
-    window: int | None = None,
-    out_of_range: OutOfRange = "clip",
-    min_width: float | None = None,
+def _hl_gauss_window_accurate(
+    y: Tensor, edges: Tensor, sigma: float, window: int, out_of_range: str, min_width: float
 ) -> tuple[Tensor | None, Tensor]:
-    """HL-Gauss target probabilities restricted to a window of bins around each target.
+    """Window (``start (N,)``, ``probs (N, window)``) with tail-accurate masses (any edges).
 
-    The Gaussian's mass beyond 6 sigma (about 1e-9) is below float32 resolution, so only the
-    ``window = 2 ceil(6 sigma / w_min) + 1`` bins nearest to the target are computed and
-    renormalised; for ``window >= K`` the result is dense.
-
-    Args:
-        target: ``(*batch)`` targets in value units, finite or infinite.
-        edges: ``(K + 1,)`` increasing bin edges.
-        sigma: Gaussian standard deviation in value units (> 0).
-        window: Number of bins to compute; default from ``sigma`` and the narrowest bin.
-        out_of_range: ``"clip"`` or ``"truncate"``, see :func:`hl_gauss_probs`.
-        min_width: The narrowest bin's width, if known (saves a device sync).
-
-    Returns:
-        ``(index, probs)``: ``index (*batch, window)`` bin indices (``None`` when dense) and
-        ``probs (*batch, window)`` (or ``(*batch, K)``) summing to 1 along the last dimension.
+    The erfc orientation (clip) or log space (truncate) of :func:`hl_gauss_probs`, restricted
+    to ``window`` bins; ``start`` is ``None`` when ``window >= K`` (dense).
     """
     num_bins = edges.numel() - 1
-    if min_width is None:
-        min_width = _min_width(edges)
-    if window is None:
-        window = _window_size(sigma, min_width, num_bins)
-    dtype = _compute_dtype(target.dtype)
-    y = _hl_gauss_prepare(
-        target.detach().to(dtype), edges.to(dtype), sigma, out_of_range, min_width
-    )
-    e = edges.to(dtype)
+    e = edges.to(y.dtype)
+    y = _hl_gauss_prepare(y, e, sigma, out_of_range, min_width)
     if window >= num_bins:
-        x = (e - y.unsqueeze(-1)) / sigma
-        return None, _hl_gauss_weights(x, out_of_range)
-    half = window // 2
-    start = (_bin_index(y, e) - half).clamp(0, num_bins - window)
-    offsets = torch.arange(window + 1, device=y.device)
-    cols = start.unsqueeze(-1) + offsets  # (*batch, window + 1) edge indices
-    x = (e[cols] - y.unsqueeze(-1)) / sigma
-    return cols[..., :-1], _hl_gauss_weights(x, out_of_range)
+        return None, _hl_gauss_weights((e - y.unsqueeze(-1)) / sigma, out_of_range)
+    start = (_bin_index(y, e) - window // 2).clamp(0, num_bins - window)
+    cols = start.unsqueeze(-1) + torch.arange(window + 1, device=y.device)
+    return start, _hl_gauss_weights((e[cols] - y.unsqueeze(-1)) / sigma, out_of_range)
+
+
+def _hl_gauss_window_fast(
+    y: Tensor, edges: Tensor, sigma: float, window: int, bin_width: float | None
+) -> tuple[Tensor | None, Tensor]:
+    """The clipped loss's target: ``erf`` differences in a window (or dense), few ops.
+
+    With the target clipped into the support, at least about half the Gaussian's mass lies in
+    the window, so the normaliser never underflows and each bin mass is exact to float32
+    resolution in absolute terms, which is all the loss and its gradient see. (The relative
+    precision of far-tail masses, kept by :func:`hl_gauss_probs`, does not matter here.)
+    Uniform supports (``bin_width`` given) locate the window arithmetically.
+    """
+    num_bins = edges.numel() - 1
+    c = _INV_SQRT2 / sigma
+    e = edges.to(y.dtype)
+    y = torch.clamp(y, e[0], e[-1])
+    if window >= num_bins:
+        x = torch.sub(e, y.unsqueeze(-1)).mul_(c)
+        start = None
+    else:
+        half = window // 2
+        y_idx = torch.nan_to_num(y, nan=0.0)
+        if bin_width is not None:
+            pos = torch.sub(y_idx, e[0]).mul_(1.0 / bin_width).floor_().sub_(half)
+            start = pos.clamp_(0, num_bins - window).long()
+            # standardised window edges: (e_0 + w (start + j) - y) / (sigma sqrt 2)
+            base = torch.sub(e[0], y).add_(start.to(y.dtype), alpha=bin_width).mul_(c)
+            offsets = torch.arange(window + 1, device=y.device, dtype=y.dtype) * (bin_width * c)
+            x = base.unsqueeze(-1) + offsets
+        else:
+            start = (_bin_index(y_idx, e) - half).clamp(0, num_bins - window)
+            cols = start.unsqueeze(-1) + torch.arange(window + 1, device=y.device)
+            x = torch.sub(e[cols], y.unsqueeze(-1)).mul_(c)
+    x.erf_()
+    p = torch.diff(x, dim=-1)
+    return start, p.div_(p.sum(-1, keepdim=True))
 
 
 def hl_gauss_probs(
@@ -375,6 +486,7 @@ def hl_gauss_loss(
     validate_args: bool = True,
     window: int | None = None,
     min_width: float | None = None,
+    bin_width: float | None = None,
 ) -> Tensor:
     """HL-Gauss cross-entropy ``CE(p(y), logits)`` (paper §3.1, eq. 3.1).
 
@@ -398,6 +510,7 @@ def hl_gauss_loss(
         validate_args: ``False`` skips the NaN check (which costs a device sync).
         window: Bins computed per target (default: enough for 6 sigma on each side).
         min_width: Narrowest bin width (default: computed from ``edges``).
+        bin_width: The bin width if ``edges`` are uniform (a faster path; the modules pass it).
 
     Returns:
         The loss in at least float32: a scalar, or ``(*batch)`` for ``reduction="none"``.
@@ -417,23 +530,31 @@ def hl_gauss_loss(
     num_bins = edges.numel() - 1
     _check_bins(logits, num_bins)
     batch = logits.shape[:-1]
-    target = _as_batch(target, batch, "target").detach()
-    mask, weight = _prepare_mask(batch, mask, weight)
-    if nan_policy == "ignore":
-        finite = ~torch.isnan(target)
-        mask = finite if mask is None else mask & finite
-    elif validate_args:
-        _check_no_nan(target if mask is None else torch.where(mask, target, 0.0))
+    target, mask, weight = _prepare_target(target, batch, mask, weight, nan_policy, validate_args)
     dtype = _compute_dtype(logits.dtype)
-    with torch.autocast(device_type=logits.device.type, enabled=False):
-        t = target.to(dtype)
+    with _no_autocast(logits.device.type):
+        flat = logits.reshape(-1, num_bins).to(dtype)
+        t = target.reshape(-1).to(dtype)
         if mask is not None:
-            t = torch.where(mask, t, torch.zeros((), dtype=dtype, device=t.device))
-        index, probs = hl_gauss_window(
-            t, edges, sigma, window=window, out_of_range=out_of_range, min_width=min_width
-        )
-        loss = _cross_entropy_rows(logits.to(dtype), index, probs)
-        return _reduce(loss, reduction, weight, mask)
+            t = torch.where(mask.reshape(-1), t, torch.zeros((), dtype=dtype, device=t.device))
+        if min_width is None:
+            min_width = bin_width if bin_width is not None else _min_width(edges)
+        if window is None:
+            window = _window_size(sigma, min_width, num_bins)
+        if flat.numel() <= DENSE_MAX_LOGITS:
+            window = num_bins
+        if out_of_range == "clip":
+            start, p = _hl_gauss_window_fast(t, edges, sigma, window, bin_width)
+        else:
+            start, p = _hl_gauss_window_accurate(t, edges, sigma, window, out_of_range, min_width)
+        fold = _Folded(flat.shape[0], reduction, weight, mask, dtype)
+        if start is None:
+            out = _dense_cross_entropy(flat, p, fold)
+        else:
+            out = _WindowCrossEntropy.apply(
+                flat.contiguous(), start, fold.scaled(p), fold.scale, fold.per_row
+            )
+        return _finish(out, batch, fold, weight, mask)
 
 
 # --------------------------------------------------------------------------------------------
@@ -493,6 +614,7 @@ def two_hot_loss(
     mask: Tensor | None = None,
     nan_policy: NanPolicy = "raise",
     validate_args: bool = True,
+    spacing: float | None = None,
 ) -> Tensor:
     """Two-Hot cross-entropy (paper §3.1; MuZero's value loss).
 
@@ -505,6 +627,8 @@ def two_hot_loss(
         mask: As in :func:`hl_gauss_loss`.
         nan_policy: As in :func:`hl_gauss_loss`.
         validate_args: As in :func:`hl_gauss_loss`.
+        spacing: The distance between atoms if they are uniform (a faster path; the module
+            passes it).
 
     Returns:
         The loss in at least float32.
@@ -520,21 +644,34 @@ def two_hot_loss(
     check_choice("nan_policy", nan_policy, _NAN_POLICIES)
     _check_bins(logits, locations.numel())
     batch = logits.shape[:-1]
-    target = _as_batch(target, batch, "target").detach()
-    mask, weight = _prepare_mask(batch, mask, weight)
-    if nan_policy == "ignore":
-        finite = ~torch.isnan(target)
-        mask = finite if mask is None else mask & finite
-    elif validate_args:
-        _check_no_nan(target if mask is None else torch.where(mask, target, 0.0))
+    target, mask, weight = _prepare_target(target, batch, mask, weight, nan_policy, validate_args)
     dtype = _compute_dtype(logits.dtype)
-    with torch.autocast(device_type=logits.device.type, enabled=False):
-        t = target.to(dtype)
+    num_bins = locations.numel()
+    with _no_autocast(logits.device.type):
+        flat = logits.reshape(-1, num_bins).to(dtype)
+        t = target.reshape(-1).to(dtype)
         if mask is not None:
-            t = torch.where(mask, t, torch.zeros((), dtype=dtype, device=t.device))
-        index, weights = _two_hot_sparse(t, locations)
-        loss = _cross_entropy_rows(logits.to(dtype), index, weights)
-        return _reduce(loss, reduction, weight, mask)
+            t = torch.where(mask.reshape(-1), t, torch.zeros((), dtype=dtype, device=t.device))
+        if spacing is not None:  # uniform atoms: locate the pair arithmetically
+            z0 = locations[0].to(dtype)
+            pos = torch.sub(t, z0).mul_(1.0 / spacing).clamp_(0, num_bins - 1)
+            lower = torch.nan_to_num(pos, nan=0.0).floor_().clamp_(max=num_bins - 2)
+            frac = pos.sub_(lower)
+            lower_idx = lower.long()
+            weights = torch.stack((1.0 - frac, frac), dim=-1)
+        else:
+            index, weights = _two_hot_sparse(t, locations)
+            lower_idx = index[:, 0]
+        fold = _Folded(flat.shape[0], reduction, weight, mask, dtype)
+        if flat.numel() <= DENSE_MAX_LOGITS:
+            index = torch.stack((lower_idx, lower_idx + 1), dim=-1)
+            p = torch.zeros_like(flat).scatter_(1, index, weights)
+            out = _dense_cross_entropy(flat, p, fold)
+        else:
+            out = _WindowCrossEntropy.apply(
+                flat.contiguous(), lower_idx, fold.scaled(weights), fold.scale, fold.per_row
+            )
+        return _finish(out, batch, fold, weight, mask)
 
 
 # --------------------------------------------------------------------------------------------
@@ -636,12 +773,16 @@ def cross_entropy_with_probs(
     batch = logits.shape[:-1]
     mask, weight = _prepare_mask(batch, mask, weight)
     dtype = _compute_dtype(logits.dtype)
-    with torch.autocast(device_type=logits.device.type, enabled=False):
-        p = target_probs.detach().to(dtype)
+    num_bins = logits.shape[-1]
+    with _no_autocast(logits.device.type):
+        flat = logits.reshape(-1, num_bins).to(dtype)
+        p = target_probs.detach().reshape(-1, num_bins).to(dtype)
         if mask is not None:
-            p = torch.where(mask.unsqueeze(-1), p, torch.zeros((), dtype=dtype, device=p.device))
-        loss = _cross_entropy_rows(logits.to(dtype), None, p)
-        return _reduce(loss, reduction, weight, mask)
+            m = mask.reshape(-1, 1)
+            p = torch.where(m, p, torch.zeros((), dtype=dtype, device=p.device))
+        fold = _Folded(flat.shape[0], reduction, weight, mask, dtype)
+        out = _dense_cross_entropy(flat, p, fold, inplace=False)
+        return _finish(out, batch, fold, weight, mask)
 
 
 # --------------------------------------------------------------------------------------------
@@ -659,7 +800,7 @@ def probs_to_value(probs: Tensor, centers: Tensor) -> Tensor:
     """
     _check_bins(probs, centers.numel(), "probs")
     dtype = _compute_dtype(probs.dtype)
-    with torch.autocast(device_type=probs.device.type, enabled=False):
+    with _no_autocast(probs.device.type):
         return torch.matmul(probs.to(dtype), centers.to(dtype))
 
 
@@ -675,7 +816,7 @@ def expected_value(logits: Tensor, centers: Tensor) -> Tensor:
     """
     _check_bins(logits, centers.numel())
     dtype = _compute_dtype(logits.dtype)
-    with torch.autocast(device_type=logits.device.type, enabled=False):
+    with _no_autocast(logits.device.type):
         probs = torch.softmax(logits.to(dtype), dim=-1)
         return torch.matmul(probs, centers.to(dtype))
 

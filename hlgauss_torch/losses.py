@@ -176,6 +176,8 @@ class HLGaussLoss(_CategoricalLoss):
         self.validate_args = validate_args
         self._min_width = F._min_width(edges)
         self._window = F._window_size(self.sigma, self._min_width, k)
+        # Uniform edges (built from the range) take the arithmetic fast path.
+        self._bin_width = mean_width if support is None else None
         self._register(edges, bin_centers(edges))
 
     @property
@@ -207,6 +209,7 @@ class HLGaussLoss(_CategoricalLoss):
             validate_args=self.validate_args,
             window=self._window,
             min_width=self._min_width,
+            bin_width=self._bin_width,
         )
 
     def transform_to_probs(self, target: Tensor) -> Tensor:
@@ -267,6 +270,9 @@ class TwoHotLoss(_CategoricalLoss):
         )
         self.nan_policy: NanPolicy = nan_policy
         self.validate_args = validate_args
+        self._spacing = (
+            float(atoms[-1] - atoms[0]) / (atoms.numel() - 1) if support is None else None
+        )
         self._register(atoms, atoms.clone())
 
     def forward(
@@ -286,6 +292,7 @@ class TwoHotLoss(_CategoricalLoss):
             mask=mask,
             nan_policy=self.nan_policy,
             validate_args=self.validate_args,
+            spacing=self._spacing,
         )
 
     def transform_to_probs(self, target: Tensor) -> Tensor:

@@ -1,0 +1,145 @@
+"""Training throughput: SB3 ``DQN`` vs ``HLGaussDQN`` (issue 4, goal 5).
+
+Environment steps per second of ``model.learn`` for SB3's own ``DQN`` (Huber loss, scalar
+head) and for ``HLGaussDQN`` with each loss, alternating candidates in shuffled order within
+each round, the same seed for every candidate, one thread. Reported: the median over rounds
+of the per-round ratio to SB3 ``DQN`` (higher is faster), main-thread CPU time beside wall
+time. CartPole-v1 uses rl-zoo3's hyper-parameters (128 gradient steps every 256 env steps);
+MinAtar Breakout trains every 4 steps with batch 32. Timings on a shared machine are noisy:
+compare ratios from the same run only. Nothing here is a pass/fail test.
+
+Run: ``python -m benchmarks.dqn_throughput [--quick] [--rounds 5] [--steps 6000]``; writes
+``results/dqn_throughput.{json,md}``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import random
+import statistics
+import time
+from typing import Any
+
+import torch
+
+from benchmarks._common import environment, quick_mode, write_outputs
+
+CANDIDATES = ("sb3_dqn", "hl_gauss", "two_hot", "c51", "mse")
+ENVS: dict[str, dict[str, Any]] = {
+    "CartPole-v1": dict(
+        policy="MlpPolicy",
+        learning_rate=2.3e-3,
+        batch_size=64,
+        buffer_size=100_000,
+        learning_starts=1000,
+        gamma=0.99,
+        target_update_interval=10,
+        train_freq=256,
+        gradient_steps=128,
+        exploration_fraction=0.16,
+        exploration_final_eps=0.04,
+        policy_kwargs=dict(net_arch=[256, 256]),
+    ),
+    "MinAtar/Breakout-v1": dict(
+        policy="CnnPolicy",
+        learning_rate=2.5e-4,
+        batch_size=32,
+        buffer_size=100_000,
+        learning_starts=1000,
+        gamma=0.99,
+        target_update_interval=1000,
+        train_freq=4,
+        gradient_steps=1,
+        exploration_fraction=0.1,
+        exploration_final_eps=0.01,
+    ),
+}
+SUPPORT = {"CartPole-v1": (0.0, 100.0), "MinAtar/Breakout-v1": (-10.0, 10.0)}
+
+
+def build(candidate: str, env_id: str, seed: int) -> Any:
+    from stable_baselines3 import DQN
+
+    from hlgauss_torch.sb3 import HLGaussDQN, MinAtarCNN
+    from hlgauss_torch.sb3.common import maybe_register_minatar
+
+    maybe_register_minatar(env_id)
+    cfg = dict(ENVS[env_id])
+    policy = cfg.pop("policy")
+    if candidate == "sb3_dqn":
+        if env_id.startswith("MinAtar"):  # SB3's NatureCNN cannot take 10x10 boolean images
+            cfg["policy_kwargs"] = dict(features_extractor_class=MinAtarCNN, net_arch=[])
+        return DQN(policy, env_id, seed=seed, **cfg)
+    v_min, v_max = SUPPORT[env_id]
+    return HLGaussDQN(
+        policy, env_id, loss=candidate, v_min=v_min, v_max=v_max, num_bins=51, seed=seed, **cfg
+    )
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--rounds", type=int, default=None)
+    ap.add_argument("--steps", type=int, default=None)
+    args = ap.parse_args(argv)
+    quick = quick_mode(args.quick)
+    rounds = args.rounds or (1 if quick else 5)
+    steps = args.steps or (1_300 if quick else 6_000)
+    torch.set_num_threads(1)
+    rng = random.Random(0)
+    rows: list[dict[str, Any]] = []
+    for env_id in ENVS:
+        for rnd in range(rounds):
+            order = list(CANDIDATES)
+            rng.shuffle(order)
+            for cand in order:
+                model = build(cand, env_id, seed=rnd)
+                w0, c0 = time.perf_counter(), time.thread_time()
+                model.learn(steps)
+                wall, cpu = time.perf_counter() - w0, time.thread_time() - c0
+                rows.append(
+                    dict(
+                        env=env_id,
+                        round=rnd,
+                        candidate=cand,
+                        steps=steps,
+                        wall_s=wall,
+                        cpu_s=cpu,
+                        steps_per_s=steps / wall,
+                    )
+                )
+                print(f"{env_id} round {rnd} {cand:9s} {steps / wall:7.0f} steps/s")
+    lines = [
+        "# DQN training throughput (issue 4)",
+        "",
+        f"Env steps per second of `learn({steps})`, {rounds} alternating rounds, 1 thread; "
+        "median of per-round ratios to SB3 `DQN` (wall; CPU time in parentheses). "
+        "Higher is faster.",
+        "",
+        "| env | SB3 DQN steps/s | " + " | ".join(CANDIDATES[1:]) + " |",
+        "|---|---:|" + "---:|" * (len(CANDIDATES) - 1),
+    ]
+    summary: dict[str, Any] = {}
+    for env_id in ENVS:
+        base = {r["round"]: r for r in rows if r["env"] == env_id and r["candidate"] == "sb3_dqn"}
+        cells = []
+        for cand in CANDIDATES[1:]:
+            mine = [r for r in rows if r["env"] == env_id and r["candidate"] == cand]
+            wall = statistics.median(base[r["round"]]["wall_s"] / r["wall_s"] for r in mine)
+            cpu = statistics.median(base[r["round"]]["cpu_s"] / r["cpu_s"] for r in mine)
+            summary.setdefault(env_id, {})[cand] = {"ratio_wall": wall, "ratio_cpu": cpu}
+            cells.append(f"{wall:.2f} ({cpu:.2f})")
+        sps = statistics.median(r["steps_per_s"] for r in base.values())
+        lines.append(f"| {env_id} | {sps:.0f} | " + " | ".join(cells) + " |")
+    payload = {
+        "config": {"rounds": rounds, "steps": steps, "envs": ENVS, "support": SUPPORT},
+        "environment": environment(),
+        "summary": summary,
+        "runs": rows,
+    }
+    write_outputs("dqn_throughput", quick, payload, "\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
