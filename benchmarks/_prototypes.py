@@ -145,8 +145,8 @@ class _WindowLogSoftmaxCE(torch.autograd.Function):
         cols = torch.arange(k, device=grad.device)
         chunk = max(1024, (grad.shape[0] * grad.shape[1]) // (16 * k))  # <= 1/8 of logits
         for r0 in range(0, n, chunk):
-            idx = start[r0:r0 + chunk].unsqueeze(1) + cols
-            grad[r0:r0 + chunk].scatter_add_(1, idx, nw[r0:r0 + chunk])
+            idx = start[r0 : r0 + chunk].unsqueeze(1) + cols
+            grad[r0 : r0 + chunk].scatter_add_(1, idx, nw[r0 : r0 + chunk])
             del idx  # before the next chunk's index is allocated
         return grad, None, None, None, None
 
@@ -171,9 +171,16 @@ class _DenseLogSoftmaxCE(torch.autograd.Function):
 
 
 class _UniformHLGaussBase(nn.Module):
-    def __init__(self, min_value: float, max_value: float, num_bins: int,
-                 sigma: float | None = None, sigma_ratio: float = 0.75,
-                 reduction: str = "mean", validate_args: bool = True) -> None:
+    def __init__(
+        self,
+        min_value: float,
+        max_value: float,
+        num_bins: int,
+        sigma: float | None = None,
+        sigma_ratio: float = 0.75,
+        reduction: str = "mean",
+        validate_args: bool = True,
+    ) -> None:
         super().__init__()
         if reduction not in ("mean", "sum"):
             raise ValueError("prototype supports reduction 'mean' or 'sum'")
@@ -189,8 +196,10 @@ class _UniformHLGaussBase(nn.Module):
         self.k = min(2 * half + 1, num_bins)
         self.half = self.k // 2
         self.register_buffer(
-            "offsets_c", (torch.arange(self.k + 1, dtype=torch.float64) * width * self.c).float(),
-            persistent=False)
+            "offsets_c",
+            (torch.arange(self.k + 1, dtype=torch.float64) * width * self.c).float(),
+            persistent=False,
+        )
         self.register_buffer("cols", torch.arange(self.k), persistent=False)
 
     def _flat(self, logits: Tensor, target: Tensor) -> tuple[Tensor, Tensor, float]:
@@ -311,9 +320,15 @@ class TwoHotProto(nn.Module):
     read, in-place softmax backward); below, a dense scatter target and native autograd.
     """
 
-    def __init__(self, min_value: float, max_value: float, num_bins: int,
-                 reduction: str = "mean", validate_args: bool = True,
-                 dense_max_logits: int = DENSE_MAX_LOGITS) -> None:
+    def __init__(
+        self,
+        min_value: float,
+        max_value: float,
+        num_bins: int,
+        reduction: str = "mean",
+        validate_args: bool = True,
+        dense_max_logits: int = DENSE_MAX_LOGITS,
+    ) -> None:
         super().__init__()
         if reduction not in ("mean", "sum"):
             raise ValueError("prototype supports reduction 'mean' or 'sum'")
@@ -337,8 +352,11 @@ class TwoHotProto(nn.Module):
         lower = pos.floor().clamp_(max=k - 2)
         frac = pos.sub_(lower).unsqueeze(1)  # (N, 1) weight of the upper atom
         # nw = -scale * [1 - frac, frac]
-        nw = torch.cat((frac - 1.0, frac.neg()), 1).mul_(scale) if scale != 1.0 else torch.cat(
-            (frac - 1.0, frac.neg()), 1)
+        nw = (
+            torch.cat((frac - 1.0, frac.neg()), 1).mul_(scale)
+            if scale != 1.0
+            else torch.cat((frac - 1.0, frac.neg()), 1)
+        )
         if flat.numel() <= self.dense_max_logits:
             index = lower.long().unsqueeze(1) + self.pair
             p = torch.zeros_like(flat).scatter_(1, index, nw)

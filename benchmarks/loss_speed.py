@@ -101,9 +101,14 @@ class PaperHLGauss(nn.Module):
     def __init__(self, min_value: float, max_value: float, num_bins: int, sigma: float) -> None:
         super().__init__()
         self.min_value, self.max_value, self.num_bins, self.sigma = (
-            min_value, max_value, num_bins, sigma)
+            min_value,
+            max_value,
+            num_bins,
+            sigma,
+        )
         self.register_buffer(
-            "support", torch.linspace(min_value, max_value, num_bins + 1, dtype=torch.float32))
+            "support", torch.linspace(min_value, max_value, num_bins + 1, dtype=torch.float32)
+        )
 
     def forward(self, logits: Tensor, target: Tensor) -> Tensor:
         # F.cross_entropy takes classes from dim 1: flatten batch dims as a user would
@@ -114,7 +119,8 @@ class PaperHLGauss(nn.Module):
         support = self.support.to(target.dtype)
         cdf_evals = torch.special.erf(
             (support - target.unsqueeze(-1))
-            / (torch.sqrt(torch.tensor(2.0, dtype=target.dtype)) * self.sigma))
+            / (torch.sqrt(torch.tensor(2.0, dtype=target.dtype)) * self.sigma)
+        )
         z = cdf_evals[..., -1] - cdf_evals[..., 0]
         bin_probs = cdf_evals[..., 1:] - cdf_evals[..., :-1]
         return bin_probs / z.unsqueeze(-1)
@@ -176,8 +182,10 @@ def c51_row_loop(q: Tensor, r: Tensor, g: float, d: Tensor, z: Tensor) -> Tensor
 def c51_reference64(q: Tensor, r: Tensor, g: float, d: Tensor, z: Tensor) -> Tensor:
     """float64 dense-matrix projection, computed in chunks of rows."""
     q, r, d, z = q.double(), r.double(), d.double(), z.double()
-    out = [c51_dense_matrix(q[i:i + 512], r[i:i + 512], g, d[i:i + 512], z)
-           for i in range(0, q.shape[0], 512)]
+    out = [
+        c51_dense_matrix(q[i : i + 512], r[i : i + 512], g, d[i : i + 512], z)
+        for i in range(0, q.shape[0], 512)
+    ]
     return torch.cat(out)
 
 
@@ -203,7 +211,8 @@ def hl_candidates(shape: tuple[int, ...], device: torch.device) -> dict[str, nn.
     c: dict[str, nn.Module] = {"paper": PaperHLGauss(LO, HI, k, s)}
     if hl_gauss_pytorch is not None:
         c["hl_gauss_pytorch"] = hl_gauss_pytorch.HLGaussLoss(
-            LO, HI, k, sigma=s, clamp_to_range=False, warn_out_of_range=False)
+            LO, HI, k, sigma=s, clamp_to_range=False, warn_out_of_range=False
+        )
     c["ours"] = HLGaussLoss(LO, HI, k, sigma=s)
     c["ours_novalidate"] = HLGaussLoss(LO, HI, k, sigma=s, validate_args=False)
     c["proto_dense"] = P.HLGaussDenseProto(LO, HI, k, sigma=s)
@@ -258,8 +267,9 @@ def _ce64(l64: Tensor, p: Tensor, shape: torch.Size) -> tuple[Tensor, Tensor]:
     return loss, grad.reshape(shape)
 
 
-def loss_and_grad(fn: Callable[[Tensor, Tensor], Tensor], logits: Tensor, target: Tensor
-                  ) -> tuple[Tensor, Tensor]:
+def loss_and_grad(
+    fn: Callable[[Tensor, Tensor], Tensor], logits: Tensor, target: Tensor
+) -> tuple[Tensor, Tensor]:
     x = logits.detach().clone().requires_grad_(True)
     loss = fn(x, target)
     loss.backward()
@@ -270,8 +280,23 @@ def loss_and_grad(fn: Callable[[Tensor, Tensor], Tensor], logits: Tensor, target
 def extreme_targets(shape: tuple[int, ...], device: torch.device, seed: int) -> Tensor:
     k = shape[-1]
     s = sigma_for(k)
-    vals = torch.tensor([LO, HI, LO - 3 * s, HI + 3 * s, LO - 12 * s, HI + 12 * s, 1e30, -1e30,
-                         math.inf, -math.inf, 0.0, LO + 0.5 * s, HI - 0.5 * s])
+    vals = torch.tensor(
+        [
+            LO,
+            HI,
+            LO - 3 * s,
+            HI + 3 * s,
+            LO - 12 * s,
+            HI + 12 * s,
+            1e30,
+            -1e30,
+            math.inf,
+            -math.inf,
+            0.0,
+            LO + 0.5 * s,
+            HI - 0.5 * s,
+        ]
+    )
     gen = torch.Generator().manual_seed(seed + 1)
     idx = torch.randint(0, vals.numel(), shape[:-1], generator=gen)
     return vals[idx].to(device)
@@ -358,9 +383,15 @@ def time_block(step: Callable[[], None], reps: int, device: torch.device) -> tup
     return (time.perf_counter() - w0) / reps, (time.thread_time() - c0) / reps
 
 
-def run_suite(steps: dict[str, Callable[[], None]], rounds: int, block_s: float,
-              max_reps: int, device: torch.device, rng: random.Random, warmup: int
-              ) -> dict[str, dict[str, Any]]:
+def run_suite(
+    steps: dict[str, Callable[[], None]],
+    rounds: int,
+    block_s: float,
+    max_reps: int,
+    device: torch.device,
+    rng: random.Random,
+    warmup: int,
+) -> dict[str, dict[str, Any]]:
     names = list(steps)
     reps: dict[str, int] = {}
     for n in names:  # warm-up and calibration
@@ -432,9 +463,15 @@ GRAD_RTOL = 2e-5  # max |g - g64| / max |g64|
 PROJ_ATOL = 5e-5
 
 
-def gate_family(family: str, label: str, shape: tuple[int, ...], cands: dict[str, Any],
-                inputs: dict[str, Tensor], device: torch.device, seed: int
-                ) -> tuple[list[dict[str, Any]], set[str]]:
+def gate_family(
+    family: str,
+    label: str,
+    shape: tuple[int, ...],
+    cands: dict[str, Any],
+    inputs: dict[str, Tensor],
+    device: torch.device,
+    seed: int,
+) -> tuple[list[dict[str, Any]], set[str]]:
     checks: list[dict[str, Any]] = []
     failed: set[str] = set()
     if family == "c51_projection":
@@ -444,8 +481,17 @@ def gate_family(family: str, label: str, shape: tuple[int, ...], cands: dict[str
             err = float((out.double() - ref).abs().max())
             mass = float((out.double().sum(-1) - 1).abs().max())
             ok = bool(math.isfinite(err) and err <= PROJ_ATOL and mass <= PROJ_ATOL)
-            checks.append({"family": family, "shape": label, "candidate": n, "kind": "random",
-                           "max_abs_err": err, "mass_err": mass, "passed": ok})
+            checks.append(
+                {
+                    "family": family,
+                    "shape": label,
+                    "candidate": n,
+                    "kind": "random",
+                    "max_abs_err": err,
+                    "mass_err": mass,
+                    "passed": ok,
+                }
+            )
             if not ok:
                 failed.add(n)
         return checks, failed
@@ -457,8 +503,17 @@ def gate_family(family: str, label: str, shape: tuple[int, ...], cands: dict[str
         le = abs(float(loss) - float(l64)) / max(1.0, abs(float(l64)))
         ge = float((grad.double() - g64).abs().max()) / gscale
         ok = bool(math.isfinite(le) and math.isfinite(ge) and le <= LOSS_RTOL and ge <= GRAD_RTOL)
-        checks.append({"family": family, "shape": label, "candidate": n, "kind": "random",
-                       "loss_rel_err": le, "grad_rel_err": ge, "passed": ok})
+        checks.append(
+            {
+                "family": family,
+                "shape": label,
+                "candidate": n,
+                "kind": "random",
+                "loss_rel_err": le,
+                "grad_rel_err": ge,
+                "passed": ok,
+            }
+        )
         if not ok:
             failed.add(n)
     # robustness on extreme targets: gating for ours and prototypes, informative for the rest
@@ -477,9 +532,19 @@ def gate_family(family: str, label: str, shape: tuple[int, ...], cands: dict[str
             finite = False
             print(f"  {n}: extreme targets raised {exc!r}", file=sys.stderr)
         ok = bool(finite and le <= LOSS_RTOL and ge <= GRAD_RTOL)
-        checks.append({"family": family, "shape": label, "candidate": n,
-                       "kind": "extreme_targets", "gating": gating, "finite": finite,
-                       "loss_rel_err": le, "grad_rel_err": ge, "passed": ok})
+        checks.append(
+            {
+                "family": family,
+                "shape": label,
+                "candidate": n,
+                "kind": "extreme_targets",
+                "gating": gating,
+                "finite": finite,
+                "loss_rel_err": le,
+                "grad_rel_err": ge,
+                "passed": ok,
+            }
+        )
         if gating and not ok:
             failed.add(n)
     return checks, failed
@@ -526,12 +591,21 @@ def machine_info(device: torch.device) -> dict[str, Any]:
         info["gpu"] = torch.cuda.get_device_name(device)
         info["cuda"] = torch.version.cuda
     try:
-        info["git_commit"] = subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, timeout=5
-        ).stdout.strip() or None
-        info["git_dirty"] = bool(subprocess.run(
-            ["git", "status", "--porcelain", "hlgauss_torch"], cwd=ROOT, capture_output=True,
-            text=True, timeout=5).stdout.strip())
+        info["git_commit"] = (
+            subprocess.run(
+                ["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, timeout=5
+            ).stdout.strip()
+            or None
+        )
+        info["git_dirty"] = bool(
+            subprocess.run(
+                ["git", "status", "--porcelain", "hlgauss_torch"],
+                cwd=ROOT,
+                capture_output=True,
+                text=True,
+                timeout=5,
+            ).stdout.strip()
+        )
     except Exception:
         pass
     return info
@@ -544,8 +618,11 @@ def evaluate_goals(res: dict[str, Any], candidate: str) -> list[dict[str, Any]]:
     """Issue 4's goals for ``candidate``, from 1-thread wall-time ratios (reported, not tested)."""
     goals: list[dict[str, Any]] = []
     rows = [r for r in res["timings"] if r["family"] == "hl_gauss" and r["threads"] == 1]
-    mem = {(m["shape"], m["candidate"]): m["multiple"] for m in res["memory"]
-           if m["family"] == "hl_gauss"}
+    mem = {
+        (m["shape"], m["candidate"]): m["multiple"]
+        for m in res["memory"]
+        if m["family"] == "hl_gauss"
+    }
     for r in rows:
         c = r["candidates"].get(candidate)
         if c is None:
@@ -554,21 +631,46 @@ def evaluate_goals(res: dict[str, Any], candidate: str) -> list[dict[str, Any]]:
         rh = c["ratio"].get("hl_gauss_pytorch", {}).get("wall")
         rf = c["ratio"].get("floor", {}).get("wall")
         if r["shape"] in GOAL_SHAPES_2_5X and rp is not None:
-            goals.append({"goal": "<= 0.4x paper (2.5x faster)", "shape": r["shape"],
-                          "value": rp, "met": rp <= 0.4})
+            goals.append(
+                {
+                    "goal": "<= 0.4x paper (2.5x faster)",
+                    "shape": r["shape"],
+                    "value": rp,
+                    "met": rp <= 0.4,
+                }
+            )
         if r["shape"] == "(32, 51)" and rp is not None:
-            goals.append({"goal": "<= 1.0x paper", "shape": r["shape"], "value": rp,
-                          "met": rp <= 1.0})
+            goals.append(
+                {"goal": "<= 1.0x paper", "shape": r["shape"], "value": rp, "met": rp <= 1.0}
+            )
         if rh is not None:
-            goals.append({"goal": "<= 1/3 hl-gauss-pytorch", "shape": r["shape"], "value": rh,
-                          "met": rh <= 1 / 3})
+            goals.append(
+                {
+                    "goal": "<= 1/3 hl-gauss-pytorch",
+                    "shape": r["shape"],
+                    "value": rh,
+                    "met": rh <= 1 / 3,
+                }
+            )
         if rf is not None:
-            goals.append({"goal": "<= 3x log_softmax floor", "shape": r["shape"], "value": rf,
-                          "met": rf <= 3.0})
+            goals.append(
+                {
+                    "goal": "<= 3x log_softmax floor",
+                    "shape": r["shape"],
+                    "value": rf,
+                    "met": rf <= 3.0,
+                }
+            )
         m = mem.get((r["shape"], candidate))
         if m is not None:
-            goals.append({"goal": "peak memory <= 1.5x logits", "shape": r["shape"],
-                          "value": m, "met": m <= 1.5})
+            goals.append(
+                {
+                    "goal": "peak memory <= 1.5x logits",
+                    "shape": r["shape"],
+                    "value": m,
+                    "met": m <= 1.5,
+                }
+            )
     return goals
 
 
@@ -582,9 +684,17 @@ def _fmt_ratio(c: dict[str, Any] | None, ref: str) -> str:
 
 def write_reports(res: dict[str, Any], out_dir: Path) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
-    res["goals"] = {c: evaluate_goals(res, c) for c in ("ours", "proto_auto", "proto_window",
-                                                         "proto_dense", "ours_novalidate",
-                                                         "proto_auto_novalidate")}
+    res["goals"] = {
+        c: evaluate_goals(res, c)
+        for c in (
+            "ours",
+            "proto_auto",
+            "proto_window",
+            "proto_dense",
+            "ours_novalidate",
+            "proto_auto_novalidate",
+        )
+    }
     tmp = out_dir / "loss_speed.json.tmp"
     tmp.write_text(json.dumps(res, indent=1, default=float))
     tmp.replace(out_dir / "loss_speed.json")
@@ -616,12 +726,19 @@ def markdown(res: dict[str, Any]) -> str:  # noqa: C901 - one flat report layout
         "",
         f"Accuracy gate (float64 reference, before any timing): "
         f"**{'passed' if res['accuracy']['passed'] else 'FAILED'}**"
-        + (f" — failed: {', '.join(sorted(set(res['accuracy']['failed'])))}"
-           if res['accuracy']['failed'] else "") + ".",
+        + (
+            f" — failed: {', '.join(sorted(set(res['accuracy']['failed'])))}"
+            if res["accuracy"]["failed"]
+            else ""
+        )
+        + ".",
         "",
     ]
-    fam_titles = {"hl_gauss": "HL-Gauss", "two_hot": "Two-Hot",
-                  "c51_projection": "C51 projection (forward only, no gradient)"}
+    fam_titles = {
+        "hl_gauss": "HL-Gauss",
+        "two_hot": "Two-Hot",
+        "c51_projection": "C51 projection (forward only, no gradient)",
+    }
     for fam, refs in REFERENCES.items():
         rows = [r for r in res["timings"] if r["family"] == fam]
         if not rows:
@@ -635,58 +752,95 @@ def markdown(res: dict[str, Any]) -> str:  # noqa: C901 - one flat report layout
             for ref in refs:
                 if not any(ref in r["candidates"] for r in trs):
                     continue
-                lines += [f"### {threads} thread{'s' if threads > 1 else ''}: ratio to `{ref}`",
-                          "",
-                          "| shape | `" + ref + "` µs | " + " | ".join(f"`{c}`" for c in cands)
-                          + " | load |",
-                          "|---|---:|" + "---:|" * len(cands) + "---|"]
+                lines += [
+                    f"### {threads} thread{'s' if threads > 1 else ''}: ratio to `{ref}`",
+                    "",
+                    "| shape | `"
+                    + ref
+                    + "` µs | "
+                    + " | ".join(f"`{c}`" for c in cands)
+                    + " | load |",
+                    "|---|---:|" + "---:|" * len(cands) + "---|",
+                ]
                 for r in trs:
                     base = r["candidates"].get(ref)
                     bus = f"{base['median_wall_us']:.1f}" if base else "–"
                     cells = [_fmt_ratio(r["candidates"].get(c), ref) for c in cands]
-                    lines.append(f"| {r['shape']} | {bus} | " + " | ".join(cells)
-                                 + f" | {r['loadavg'][0]:.2f} |")
+                    lines.append(
+                        f"| {r['shape']} | {bus} | "
+                        + " | ".join(cells)
+                        + f" | {r['loadavg'][0]:.2f} |"
+                    )
                 lines.append("")
-            lines += [f"Median wall µs per call ({threads} thread{'s' if threads > 1 else ''}):",
-                      "",
-                      "| shape | " + " | ".join(f"`{c}`" for c in cands) + " |",
-                      "|---|" + "---:|" * len(cands)]
+            lines += [
+                f"Median wall µs per call ({threads} thread{'s' if threads > 1 else ''}):",
+                "",
+                "| shape | " + " | ".join(f"`{c}`" for c in cands) + " |",
+                "|---|" + "---:|" * len(cands),
+            ]
             for r in trs:
-                lines.append(f"| {r['shape']} | " + " | ".join(
-                    f"{r['candidates'][c]['median_wall_us']:.1f}" if c in r["candidates"]
-                    else "–" for c in cands) + " |")
+                lines.append(
+                    f"| {r['shape']} | "
+                    + " | ".join(
+                        f"{r['candidates'][c]['median_wall_us']:.1f}"
+                        if c in r["candidates"]
+                        else "–"
+                        for c in cands
+                    )
+                    + " |"
+                )
             lines.append("")
     mem = res["memory"]
     if mem:
-        lines += ["## Peak memory during forward + backward (multiple of the logits' bytes)", "",
-                  "Allocation events from `torch.profiler(profile_memory=True)`; the gradient "
-                  "(1.0x) is included; `floor` (log_softmax forward + backward) is 2.0x by "
-                  "construction (log-probs + gradient).", ""]
+        lines += [
+            "## Peak memory during forward + backward (multiple of the logits' bytes)",
+            "",
+            "Allocation events from `torch.profiler(profile_memory=True)`; the gradient "
+            "(1.0x) is included; `floor` (log_softmax forward + backward) is 2.0x by "
+            "construction (log-probs + gradient).",
+            "",
+        ]
         for fam in ("hl_gauss", "two_hot"):
             fm = [x for x in mem if x["family"] == fam]
             if not fm:
                 continue
             cands = list(dict.fromkeys(x["candidate"] for x in fm))
             shapes = list(dict.fromkeys(x["shape"] for x in fm))
-            lines += [f"{fam_titles[fam]}:", "",
-                      "| shape | " + " | ".join(f"`{c}`" for c in cands) + " |",
-                      "|---|" + "---:|" * len(cands)]
+            lines += [
+                f"{fam_titles[fam]}:",
+                "",
+                "| shape | " + " | ".join(f"`{c}`" for c in cands) + " |",
+                "|---|" + "---:|" * len(cands),
+            ]
             for s in shapes:
                 vals = {x["candidate"]: x["multiple"] for x in fm if x["shape"] == s}
-                lines.append(f"| {s} | " + " | ".join(
-                    f"{vals[c]:.2f}" if vals.get(c) is not None else "–" for c in cands) + " |")
+                lines.append(
+                    f"| {s} | "
+                    + " | ".join(
+                        f"{vals[c]:.2f}" if vals.get(c) is not None else "–" for c in cands
+                    )
+                    + " |"
+                )
             lines.append("")
         fm = [x for x in mem if x["family"] == "c51_projection"]
         if fm:
             cands = list(dict.fromkeys(x["candidate"] for x in fm))
             shapes = list(dict.fromkeys(x["shape"] for x in fm))
-            lines += ["C51 projection (multiple of the (B, K) probabilities' bytes):", "",
-                      "| shape | " + " | ".join(f"`{c}`" for c in cands) + " |",
-                      "|---|" + "---:|" * len(cands)]
+            lines += [
+                "C51 projection (multiple of the (B, K) probabilities' bytes):",
+                "",
+                "| shape | " + " | ".join(f"`{c}`" for c in cands) + " |",
+                "|---|" + "---:|" * len(cands),
+            ]
             for s in shapes:
                 vals = {x["candidate"]: x["multiple"] for x in fm if x["shape"] == s}
-                lines.append(f"| {s} | " + " | ".join(
-                    f"{vals[c]:.2f}" if vals.get(c) is not None else "–" for c in cands) + " |")
+                lines.append(
+                    f"| {s} | "
+                    + " | ".join(
+                        f"{vals[c]:.2f}" if vals.get(c) is not None else "–" for c in cands
+                    )
+                    + " |"
+                )
             lines.append("")
     if res.get("goals"):
         lines += ["## Issue 4 goals (1 thread, wall-time ratios; reported, never tested)", ""]
@@ -694,21 +848,37 @@ def markdown(res: dict[str, Any]) -> str:  # noqa: C901 - one flat report layout
             if not goals:
                 continue
             met = sum(g["met"] for g in goals)
-            lines += [f"`{cand}`: {met}/{len(goals)} met. Missed: "
-                      + (", ".join(f"{g['goal']} at {g['shape']} ({g['value']:.2f})"
-                                   for g in goals if not g["met"]) or "none"), ""]
-    lines += ["## Accuracy gate", "",
-              "| family | shape | candidate | targets | loss rel. err | grad rel. err | passed |",
-              "|---|---|---|---|---:|---:|---|"]
+            lines += [
+                f"`{cand}`: {met}/{len(goals)} met. Missed: "
+                + (
+                    ", ".join(
+                        f"{g['goal']} at {g['shape']} ({g['value']:.2f})"
+                        for g in goals
+                        if not g["met"]
+                    )
+                    or "none"
+                ),
+                "",
+            ]
+    lines += [
+        "## Accuracy gate",
+        "",
+        "| family | shape | candidate | targets | loss rel. err | grad rel. err | passed |",
+        "|---|---|---|---|---:|---:|---|",
+    ]
     for c in res["accuracy"]["checks"]:
         if c["family"] == "c51_projection":
-            lines.append(f"| {c['family']} | {c['shape']} | `{c['candidate']}` | random | "
-                         f"{c['max_abs_err']:.1e} (abs) | mass {c['mass_err']:.1e} | "
-                         f"{c['passed']} |")
+            lines.append(
+                f"| {c['family']} | {c['shape']} | `{c['candidate']}` | random | "
+                f"{c['max_abs_err']:.1e} (abs) | mass {c['mass_err']:.1e} | "
+                f"{c['passed']} |"
+            )
         else:
             tag = c["kind"] + ("" if c.get("gating", True) else " (informative)")
-            lines.append(f"| {c['family']} | {c['shape']} | `{c['candidate']}` | {tag} | "
-                         f"{c['loss_rel_err']:.1e} | {c['grad_rel_err']:.1e} | {c['passed']} |")
+            lines.append(
+                f"| {c['family']} | {c['shape']} | `{c['candidate']}` | {tag} | "
+                f"{c['loss_rel_err']:.1e} | {c['grad_rel_err']:.1e} | {c['passed']} |"
+            )
     lines.append("")
     return "\n".join(lines)
 
@@ -720,9 +890,12 @@ def markdown(res: dict[str, Any]) -> str:  # noqa: C901 - one flat report layout
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--quick", action="store_true",
-                   default=os.environ.get("HLGAUSS_QUICK", "") not in ("", "0"),
-                   help="smoke test: small shapes, few rounds (also HLGAUSS_QUICK=1)")
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        default=os.environ.get("HLGAUSS_QUICK", "") not in ("", "0"),
+        help="smoke test: small shapes, few rounds (also HLGAUSS_QUICK=1)",
+    )
     p.add_argument("--device", default="auto", help="cpu, cuda, cuda:N or auto")
     p.add_argument("--threads", default=None, help="comma-separated, default 1,2 (CPU only)")
     p.add_argument("--rounds", type=int, default=None)
@@ -761,18 +934,27 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:  # noqa: C901 - linea
     res: dict[str, Any] = {
         "meta": {
             "started": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-            "quick": quick, "rounds": rounds, "block_ms": block_s * 1e3, "threads": threads_list,
-            "seed": a.seed, "support": [LO, HI], "sigma_ratio": SIGMA_RATIO,
-            "dtype": "float32", "loadavg_start": list(os.getloadavg()),
-            "machine": machine_info(device), "argv": sys.argv[1:],
+            "quick": quick,
+            "rounds": rounds,
+            "block_ms": block_s * 1e3,
+            "threads": threads_list,
+            "seed": a.seed,
+            "support": [LO, HI],
+            "sigma_ratio": SIGMA_RATIO,
+            "dtype": "float32",
+            "loadavg_start": list(os.getloadavg()),
+            "machine": machine_info(device),
+            "argv": sys.argv[1:],
             "shapes": {label: list(s) for label, s in shapes},
             "window_bins": {label: P.HLGaussWindowProto(LO, HI, s[-1]).k for label, s in shapes},
             "dense_max_logits": P.DENSE_MAX_LOGITS,
             "notes": "ratio = median over rounds of t(candidate)/t(reference) in the same round; "
-                     "wall = perf_counter, cpu = thread_time of the main thread",
+            "wall = perf_counter, cpu = thread_time of the main thread",
         },
         "accuracy": {"passed": True, "failed": [], "checks": []},
-        "memory": [], "timings": [], "finished": False,
+        "memory": [],
+        "timings": [],
+        "finished": False,
     }
 
     # ---- build everything and run the accuracy gate before any timing -----------------------
@@ -782,11 +964,25 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:  # noqa: C901 - linea
         k = shape[-1]
         base = make_inputs(shape, device, a.seed)
         if "hl_gauss" in families:
-            suites.append({"family": "hl_gauss", "label": label, "shape": shape,
-                           "cands": hl_candidates(shape, device), "inputs": base})
+            suites.append(
+                {
+                    "family": "hl_gauss",
+                    "label": label,
+                    "shape": shape,
+                    "cands": hl_candidates(shape, device),
+                    "inputs": base,
+                }
+            )
         if "two_hot" in families:
-            suites.append({"family": "two_hot", "label": label, "shape": shape,
-                           "cands": two_hot_candidates(shape, device), "inputs": base})
+            suites.append(
+                {
+                    "family": "two_hot",
+                    "label": label,
+                    "shape": shape,
+                    "cands": two_hot_candidates(shape, device),
+                    "inputs": base,
+                }
+            )
         if "c51_projection" in families:
             rows = math.prod(shape[:-1])
             gen = torch.Generator().manual_seed(a.seed + 2)
@@ -803,26 +999,40 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:  # noqa: C901 - linea
                 cands["dense_matrix"] = c51_dense_matrix
             if rows <= LOOP_MAX_ROWS:
                 cands["row_loop"] = c51_row_loop
-            suites.append({"family": "c51_projection", "label": label, "shape": (rows, k),
-                           "cands": cands, "inputs": inputs})
+            suites.append(
+                {
+                    "family": "c51_projection",
+                    "label": label,
+                    "shape": (rows, k),
+                    "cands": cands,
+                    "inputs": inputs,
+                }
+            )
     print(f"accuracy gate on {device} ...", flush=True)
     for s in suites:
-        checks, failed = gate_family(s["family"], s["label"], s["shape"], s["cands"],
-                                     s["inputs"], device, a.seed)
+        checks, failed = gate_family(
+            s["family"], s["label"], s["shape"], s["cands"], s["inputs"], device, a.seed
+        )
         res["accuracy"]["checks"] += checks
         for n in failed:
             res["accuracy"]["failed"].append(f"{s['family']}:{n}@{s['label']}")
         s["failed"] = failed
     res["accuracy"]["passed"] = not res["accuracy"]["failed"]
-    print("accuracy gate " + ("passed" if res["accuracy"]["passed"]
-                              else f"FAILED: {res['accuracy']['failed']}"), flush=True)
+    print(
+        "accuracy gate "
+        + ("passed" if res["accuracy"]["passed"] else f"FAILED: {res['accuracy']['failed']}"),
+        flush=True,
+    )
     write_reports(res, out_dir)
 
     # ---- steps, peak memory (1 thread) ------------------------------------------------------
     for s in suites:
         kind = "projection" if s["family"] == "c51_projection" else "loss"
-        steps = {n: make_step(kind, fn, s["inputs"]) for n, fn in s["cands"].items()
-                 if n not in s["failed"]}
+        steps = {
+            n: make_step(kind, fn, s["inputs"])
+            for n, fn in s["cands"].items()
+            if n not in s["failed"]
+        }
         if s["family"] != "c51_projection":
             steps["floor"] = make_step("floor", None, s["inputs"])
             nbytes = s["inputs"]["logits"].numel() * s["inputs"]["logits"].element_size()
@@ -833,9 +1043,16 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:  # noqa: C901 - linea
             if n == "row_loop":
                 continue
             pk = peak_memory(st, device)
-            res["memory"].append({"family": s["family"], "shape": s["label"], "candidate": n,
-                                  "peak_bytes": pk, "reference_bytes": nbytes,
-                                  "multiple": None if pk is None else pk / nbytes})
+            res["memory"].append(
+                {
+                    "family": s["family"],
+                    "shape": s["label"],
+                    "candidate": n,
+                    "peak_bytes": pk,
+                    "reference_bytes": nbytes,
+                    "multiple": None if pk is None else pk / nbytes,
+                }
+            )
     write_reports(res, out_dir)
 
     # ---- timing --------------------------------------------------------------------------
@@ -847,24 +1064,33 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:  # noqa: C901 - linea
             t0 = time.perf_counter()
             raw = run_suite(s["steps"], rounds, block_s, max_reps, device, rng, warmup)
             summ = summarise(raw, REFERENCES[s["family"]])
-            res["timings"].append({
-                "family": s["family"], "shape": s["label"], "dims": list(s["shape"]),
-                "threads": threads, "loadavg": list(os.getloadavg()), "loadavg_before": list(la0),
-                "seconds": time.perf_counter() - t0, "candidates": summ,
-            })
+            res["timings"].append(
+                {
+                    "family": s["family"],
+                    "shape": s["label"],
+                    "dims": list(s["shape"]),
+                    "threads": threads,
+                    "loadavg": list(os.getloadavg()),
+                    "loadavg_before": list(la0),
+                    "seconds": time.perf_counter() - t0,
+                    "candidates": summ,
+                }
+            )
             ref = REFERENCES[s["family"]][0]
             brief = ", ".join(
-                f"{n} {c['ratio'][ref]['wall']:.2f}" for n, c in summ.items() if ref in c["ratio"])
-            print(f"[{threads}t] {s['family']:>15} {s['label']:>18}: vs {ref}: {brief}",
-                  flush=True)
+                f"{n} {c['ratio'][ref]['wall']:.2f}" for n, c in summ.items() if ref in c["ratio"]
+            )
+            print(f"[{threads}t] {s['family']:>15} {s['label']:>18}: vs {ref}: {brief}", flush=True)
             write_reports(res, out_dir)
 
     res["finished"] = True
     res["meta"]["seconds"] = time.perf_counter() - t_start
     res["meta"]["loadavg_end"] = list(os.getloadavg())
     write_reports(res, out_dir)
-    print(f"wrote {out_dir / 'loss_speed.json'} and {out_dir / 'loss_speed.md'} "
-          f"({res['meta']['seconds']:.0f} s)")
+    print(
+        f"wrote {out_dir / 'loss_speed.json'} and {out_dir / 'loss_speed.md'} "
+        f"({res['meta']['seconds']:.0f} s)"
+    )
     return res
 
 

@@ -14,9 +14,12 @@ import argparse
 import os
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from hlgauss_torch.sb3.dqn import DQNLoss
 
 QUICK = os.environ.get("HLGAUSS_QUICK", "") not in ("", "0")
 
@@ -33,10 +36,10 @@ ZOO_CARTPOLE: dict[str, Any] = dict(
     exploration_fraction=0.16,
     exploration_final_eps=0.04,
 )
-LOSSES = {"hl_gauss": "HL-Gauss (cross-entropy)", "mse": "MSE (regression)"}
+LOSSES: dict[DQNLoss, str] = {"hl_gauss": "HL-Gauss (cross-entropy)", "mse": "MSE (regression)"}
 
 
-def _run(loss: str, steps: int, seed: int, progress: bool) -> dict[str, Any]:
+def _run(loss: DQNLoss, steps: int, seed: int, progress: bool) -> dict[str, Any]:
     import gymnasium as gym
     from stable_baselines3.common.evaluation import evaluate_policy
     from stable_baselines3.common.monitor import Monitor
@@ -44,7 +47,7 @@ def _run(loss: str, steps: int, seed: int, progress: bool) -> dict[str, Any]:
     from hlgauss_torch.sb3 import HLGaussDQN
 
     env = Monitor(gym.make("CartPole-v1"))
-    kwargs = dict(ZOO_CARTPOLE)
+    kwargs: dict[str, Any] = dict(ZOO_CARTPOLE)
     if QUICK:
         kwargs.update(learning_starts=100, train_freq=16, gradient_steps=8)
     model = HLGaussDQN(
@@ -64,6 +67,7 @@ def _run(loss: str, steps: int, seed: int, progress: bool) -> dict[str, Any]:
     eval_env = Monitor(gym.make("CartPole-v1"))
     eval_env.reset(seed=10_000 + seed)
     mean, std = evaluate_policy(model, eval_env, n_eval_episodes=3 if QUICK else 10)
+    assert isinstance(mean, float) and isinstance(std, float)
     returns = np.asarray(env.get_episode_rewards(), dtype=float)
     lengths = np.cumsum(env.get_episode_lengths())
     return dict(

@@ -26,7 +26,11 @@ def _run(args: list[str], out: Path, env_quick: bool = False) -> dict:
         env["HLGAUSS_QUICK"] = "1"
     proc = subprocess.run(
         [sys.executable, *args, "--out", str(out), "--device", "cpu"],
-        cwd=ROOT, env=env, capture_output=True, text=True, timeout=300,
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     return json.loads((out / "loss_speed.json").read_text())
@@ -60,8 +64,11 @@ def test_loss_speed_quick_mode(tmp_path: Path) -> None:
 
     mem = {(m["family"], m["candidate"]) for m in res["memory"] if m["multiple"] is not None}
     assert ("hl_gauss", "ours") in mem and ("hl_gauss", "paper") in mem
-    floor = [m["multiple"] for m in res["memory"]
-             if m["family"] == "hl_gauss" and m["candidate"] == "floor"]
+    floor = [
+        m["multiple"]
+        for m in res["memory"]
+        if m["family"] == "hl_gauss" and m["candidate"] == "floor"
+    ]
     # one log_softmax forward + backward holds the log-probs and the gradient: 2x the logits
     assert floor and all(1.9 < f < 2.2 for f in floor)
 
@@ -72,8 +79,20 @@ def test_loss_speed_quick_mode(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_loss_speed_module_entry_point_env_quick(tmp_path: Path) -> None:
-    res = _run(["-m", "benchmarks.loss_speed", "--families", "hl_gauss",
-                "--shapes", "(32, 51)", "--rounds", "2"], tmp_path, env_quick=True)
+    res = _run(
+        [
+            "-m",
+            "benchmarks.loss_speed",
+            "--families",
+            "hl_gauss",
+            "--shapes",
+            "(32, 51)",
+            "--rounds",
+            "2",
+        ],
+        tmp_path,
+        env_quick=True,
+    )
     assert res["meta"]["quick"] is True
     assert res["accuracy"]["passed"] is True
     assert [r["shape"] for r in res["timings"]] == ["(32, 51)"]
