@@ -33,7 +33,15 @@ __all__ = [
 
 
 def check_range(min_value: float, max_value: float, num_bins: int) -> None:
-    """Raises ``ValueError`` unless ``min_value < max_value`` are finite and ``num_bins >= 2``."""
+    """Raises ``ValueError`` unless ``min_value < max_value`` are finite and ``num_bins >= 2``.
+
+    Examples:
+        >>> check_range(0.0, 1.0, 51)
+        >>> check_range(1.0, 0.0, 51)
+        Traceback (most recent call last):
+        ...
+        ValueError: min_value must be < max_value, got min_value=1.0, max_value=0.0
+    """
     if isinstance(num_bins, bool) or not isinstance(num_bins, int):
         raise TypeError(f"num_bins must be an int, got {type(num_bins).__name__}")
     if num_bins < 2:
@@ -61,6 +69,14 @@ def validate_support(
 
     Returns:
         A 1-D floating tensor (float32 unless ``support`` already was floating point).
+
+    Examples:
+        >>> validate_support([0, 1, 3])
+        tensor([0., 1., 3.])
+        >>> validate_support([0.0, 2.0, 1.0])
+        Traceback (most recent call last):
+        ...
+        ValueError: support must be strictly increasing
     """
     t = torch.as_tensor(support)
     if not t.is_floating_point():
@@ -103,7 +119,12 @@ def uniform_locations(
 
 
 def bin_centers(edges: Tensor) -> Tensor:
-    """Centres ``(e_i + e_{i+1}) / 2`` of the bins with the given edges, shape ``(K,)``."""
+    """Centres ``(e_i + e_{i+1}) / 2`` of the bins with the given edges, shape ``(K,)``.
+
+    Examples:
+        >>> bin_centers(torch.tensor([0.0, 1.0, 3.0]))
+        tensor([0.5000, 2.0000])
+    """
     return (edges[:-1] + edges[1:]) / 2
 
 

@@ -135,7 +135,20 @@ def h_inverse(x: Tensor, eps: float = DEFAULT_H_EPS) -> Tensor:
 
 
 class ValueTransform(Protocol):
-    """A strictly increasing map with an inverse, e.g. :class:`SymlogTransform`."""
+    """A strictly increasing map with an inverse, e.g. :class:`SymlogTransform`.
+
+    Anything with ``forward`` and ``inverse`` methods fits, e.g. for
+    :func:`hlgauss_torch.support.transformed_edges`.
+
+    Examples:
+        >>> import torch
+        >>> class Cube:
+        ...     def forward(self, x): return torch.sign(x) * x.abs() ** (1 / 3)
+        ...     def inverse(self, x): return x**3
+        >>> from hlgauss_torch.support import transformed_edges
+        >>> transformed_edges(-8.0, 8.0, 4, Cube())
+        tensor([-8., -1.,  0.,  1.,  8.])
+    """
 
     def forward(self, x: Tensor) -> Tensor:
         """Maps values into the transformed space."""
@@ -147,7 +160,14 @@ class ValueTransform(Protocol):
 
 
 class SymlogTransform:
-    """:func:`symlog` / :func:`symexp` as a pair (``forward`` / ``inverse``)."""
+    """:func:`symlog` / :func:`symexp` as a pair (``forward`` / ``inverse``).
+
+    Examples:
+        >>> import torch
+        >>> t = SymlogTransform()
+        >>> t.inverse(t.forward(torch.tensor([-100.0, 0.5])))
+        tensor([-100.0000,    0.5000])
+    """
 
     def forward(self, x: Tensor) -> Tensor:
         """Applies :func:`symlog`."""
@@ -162,7 +182,14 @@ class SymlogTransform:
 
 
 class HTransform:
-    """:func:`h_transform` / :func:`h_inverse` as a pair, with a fixed ``eps``."""
+    """:func:`h_transform` / :func:`h_inverse` as a pair, with a fixed ``eps``.
+
+    Examples:
+        >>> import torch
+        >>> t = HTransform(eps=1e-3)
+        >>> t.inverse(t.forward(torch.tensor([-1e4, 1e-6])))
+        tensor([-1.0000e+04,  1.0000e-06])
+    """
 
     def __init__(self, eps: float = DEFAULT_H_EPS) -> None:
         if eps <= 0:
