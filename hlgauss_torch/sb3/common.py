@@ -26,6 +26,16 @@ def register_minatar_envs() -> bool:
 
     Returns:
         Whether the environments are registered (``False`` if ``minatar`` is not installed).
+
+    Examples:
+        >>> import gymnasium as gym
+        >>> from hlgauss_torch.sb3 import register_minatar_envs
+        >>> registered = register_minatar_envs()  # False, and a no-op, without minatar
+        >>> registered == ("MinAtar/Breakout-v1" in gym.registry)
+        True
+        >>> if registered:
+        ...     env = gym.make("MinAtar/Breakout-v1")
+        ...     assert env.observation_space.shape == (10, 10, 4)  # channels-last bool grid
     """
     if "MinAtar/Breakout-v1" in gym.registry:
         return True

@@ -84,17 +84,19 @@ class HLGaussDQN(DQN):
     ``[v_min, v_max]``) and, for the categorical losses, ``q_entropy`` (mean entropy in nats
     of the predicted distribution for the taken action).
 
+    Every other argument (``learning_rate``, ``buffer_size``, ``learning_starts``,
+    ``batch_size``, ``tau``, ``gamma``, ``train_freq``, ``gradient_steps``,
+    ``replay_buffer_class``, ``replay_buffer_kwargs``, ``optimize_memory_usage``, ``n_steps``,
+    ``target_update_interval``, ``exploration_fraction``, ``exploration_initial_eps``,
+    ``exploration_final_eps``, ``max_grad_norm``, ``stats_window_size``, ``tensorboard_log``,
+    ``policy_kwargs``, ``verbose``, ``seed``, ``device``, ``_init_setup_model``) is SB3's
+    ``DQN`` argument, in the same position with the same default.
+
     Args:
         policy: ``"MlpPolicy"``, ``"CnnPolicy"`` (``NatureCNN`` for uint8 images of at least
             36x36, :class:`~hlgauss_torch.sb3.policies.MinAtarCNN` for smaller ones such as
             MinAtar), ``"MultiInputPolicy"`` or a policy class.
         env: Environment or its id; ids ``"MinAtar/..."`` are registered on the fly.
-        learning_rate, buffer_size, learning_starts, batch_size, tau, gamma, train_freq,
-            gradient_steps, replay_buffer_class, replay_buffer_kwargs, optimize_memory_usage,
-            n_steps, target_update_interval, exploration_fraction, exploration_initial_eps,
-            exploration_final_eps, max_grad_norm, stats_window_size, tensorboard_log,
-            policy_kwargs, verbose, seed, device, _init_setup_model: As in SB3's ``DQN``,
-            same defaults.
         loss: One of ``"hl_gauss"`` (default), ``"two_hot"``, ``"c51"``, ``"mse"``,
             ``"huber"``, ``"mse_categorical"``.
         v_min: Lower end of the support in return units (default -10, the paper's Atari

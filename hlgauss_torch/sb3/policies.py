@@ -224,6 +224,22 @@ class CategoricalQNetwork(QNetwork):
         num_bins: Number of bins ``K`` (default 51).
         head_type: ``"histogram"`` (default; HL-Gauss bins), ``"atoms"`` (Two-Hot, C51) or
             ``"scalar"``; see :func:`make_centers`.
+
+    Examples:
+        >>> import torch
+        >>> from gymnasium import spaces
+        >>> from stable_baselines3.common.torch_layers import FlattenExtractor
+        >>> from hlgauss_torch.sb3 import CategoricalQNetwork
+        >>> obs_space = spaces.Box(-1.0, 1.0, (4,))
+        >>> q_net = CategoricalQNetwork(
+        ...     obs_space, spaces.Discrete(2), FlattenExtractor(obs_space), features_dim=4,
+        ...     v_min=0.0, v_max=100.0, num_bins=51,
+        ... )
+        >>> obs = torch.zeros(3, 4)
+        >>> q_net.forward_logits(obs).shape  # (B, A, K)
+        torch.Size([3, 2, 51])
+        >>> q_net(obs).shape  # expected Q-values (B, A)
+        torch.Size([3, 2])
     """
 
     centers: th.Tensor
@@ -324,6 +340,22 @@ class CategoricalDQNPolicy(DQNPolicy):
         num_bins: Number of bins ``K`` (default 51).
         head_type: ``"histogram"`` (default), ``"atoms"`` or ``"scalar"``; ``HLGaussDQN`` sets it
             from its ``loss``.
+
+    Examples:
+        >>> import torch
+        >>> from gymnasium import spaces
+        >>> from hlgauss_torch.sb3 import CategoricalDQNPolicy
+        >>> policy = CategoricalDQNPolicy(
+        ...     spaces.Box(-1.0, 1.0, (4,)), spaces.Discrete(2), lr_schedule=lambda _: 1e-3,
+        ...     v_min=0.0, v_max=100.0, num_bins=21,
+        ... )
+        >>> policy.q_net.forward_logits(torch.zeros(3, 4)).shape  # online network, (B, A, K)
+        torch.Size([3, 2, 21])
+        >>> policy.q_net_target(torch.zeros(3, 4)).shape  # target network, Q-values (B, A)
+        torch.Size([3, 2])
+        >>> action, _ = policy.predict(torch.zeros(4).numpy(), deterministic=True)
+        >>> action.shape, int(action) in (0, 1)
+        ((), True)
     """
 
     q_net: CategoricalQNetwork
@@ -392,6 +424,17 @@ class CategoricalCnnPolicy(CategoricalDQNPolicy):
     ``features_extractor_class=None`` (default) picks :func:`default_cnn_extractor`:
     ``NatureCNN`` for uint8 images of at least 36x36, :class:`MinAtarCNN` otherwise (MinAtar).
     Other arguments as :class:`CategoricalDQNPolicy`.
+
+    Examples:
+        >>> import torch
+        >>> from gymnasium import spaces
+        >>> from hlgauss_torch.sb3 import CategoricalCnnPolicy
+        >>> minatar_like = spaces.Box(0, 1, (10, 10, 4), dtype=bool)  # MinAtar Breakout
+        >>> policy = CategoricalCnnPolicy(minatar_like, spaces.Discrete(3), lambda _: 1e-4)
+        >>> type(policy.q_net.features_extractor).__name__
+        'MinAtarCNN'
+        >>> policy.q_net.forward_logits(torch.zeros(2, 10, 10, 4)).shape
+        torch.Size([2, 3, 51])
     """
 
     def __init__(
@@ -435,6 +478,20 @@ class CategoricalMultiInputPolicy(CategoricalDQNPolicy):
     """:class:`CategoricalDQNPolicy` for ``Dict`` observations (``"MultiInputPolicy"``).
 
     Uses SB3's ``CombinedExtractor`` by default. Arguments as :class:`CategoricalDQNPolicy`.
+
+    Examples:
+        >>> import torch
+        >>> from gymnasium import spaces
+        >>> from hlgauss_torch.sb3 import CategoricalMultiInputPolicy
+        >>> obs_space = spaces.Dict(
+        ...     {"position": spaces.Box(-1.0, 1.0, (3,)), "velocity": spaces.Box(-1.0, 1.0, (2,))}
+        ... )
+        >>> policy = CategoricalMultiInputPolicy(obs_space, spaces.Discrete(4), lambda _: 1e-3)
+        >>> obs = {"position": torch.zeros(5, 3), "velocity": torch.zeros(5, 2)}
+        >>> policy.q_net.forward_logits(obs).shape
+        torch.Size([5, 4, 51])
+        >>> policy.q_net(obs).shape
+        torch.Size([5, 4])
     """
 
     def __init__(
@@ -487,6 +544,19 @@ class CategoricalValueHead(nn.Module):
     Args:
         in_features: Size of the critic's latent vector.
         centers: ``(K,)`` bin centres (value units).
+
+    Examples:
+        >>> import torch
+        >>> from hlgauss_torch.sb3 import CategoricalValueHead, make_centers
+        >>> head = CategoricalValueHead(64, make_centers(0.0, 100.0, 51, "histogram"))
+        >>> latent = torch.zeros(8, 64)
+        >>> head.logits(latent).shape
+        torch.Size([8, 51])
+        >>> head(latent).shape  # expected value, SB3's value_net shape
+        torch.Size([8, 1])
+        >>> _ = torch.nn.init.zeros_(head.linear.weight), torch.nn.init.zeros_(head.linear.bias)
+        >>> round(head(latent[:1]).item(), 4)  # uniform logits: the mean of the centres
+        50.0
     """
 
     centers: th.Tensor
@@ -529,6 +599,25 @@ class CategoricalActorCriticPolicy(ActorCriticPolicy):
     With ``ortho_init=True`` (default) the value head gets an orthogonal initialisation with
     gain 0.01, as SB3 gives the action head: the initial value distribution is close to
     uniform (maximum entropy) rather than random.
+
+    Examples:
+        >>> import torch
+        >>> from gymnasium import spaces
+        >>> from hlgauss_torch.sb3 import CategoricalActorCriticPolicy
+        >>> policy = CategoricalActorCriticPolicy(
+        ...     spaces.Box(-1.0, 1.0, (4,)), spaces.Discrete(2), lambda _: 3e-4,
+        ...     v_min=0.0, v_max=100.0, num_bins=51,
+        ... )
+        >>> obs = torch.zeros(3, 4)
+        >>> policy.predict_values(obs).shape  # expected value, as SB3's
+        torch.Size([3, 1])
+        >>> policy.predict_value_logits(obs).shape
+        torch.Size([3, 51])
+        >>> logits, log_prob, entropy = policy.evaluate_actions_with_logits(
+        ...     obs, torch.tensor([0, 1, 0])
+        ... )
+        >>> logits.shape, log_prob.shape, entropy.shape
+        (torch.Size([3, 51]), torch.Size([3]), torch.Size([3]))
     """
 
     value_net: CategoricalValueHead  # type: ignore[assignment]  # SB3 annotates nn.Linear
@@ -638,6 +727,20 @@ class CategoricalActorCriticCnnPolicy(CategoricalActorCriticPolicy):
 
     ``features_extractor_class=None`` (default) picks :func:`default_cnn_extractor`
     (``NatureCNN`` for uint8 images of at least 36x36, :class:`MinAtarCNN` otherwise).
+
+    Examples:
+        >>> import torch
+        >>> from gymnasium import spaces
+        >>> from hlgauss_torch.sb3 import CategoricalActorCriticCnnPolicy
+        >>> minatar_like = spaces.Box(0, 1, (10, 10, 4), dtype=bool)  # MinAtar Breakout
+        >>> policy = CategoricalActorCriticCnnPolicy(
+        ...     minatar_like, spaces.Discrete(3), lambda _: 3e-4, v_min=0.0, v_max=50.0
+        ... )
+        >>> type(policy.features_extractor).__name__
+        'MinAtarCNN'
+        >>> obs = torch.zeros(2, 10, 10, 4)
+        >>> policy.predict_values(obs).shape, policy.predict_value_logits(obs).shape
+        (torch.Size([2, 1]), torch.Size([2, 51]))
     """
 
     def __init__(
@@ -690,7 +793,25 @@ class CategoricalActorCriticCnnPolicy(CategoricalActorCriticPolicy):
 
 
 class CategoricalMultiInputActorCriticPolicy(CategoricalActorCriticPolicy):
-    """:class:`CategoricalActorCriticPolicy` for ``Dict`` observations (``"MultiInputPolicy"``)."""
+    """:class:`CategoricalActorCriticPolicy` for ``Dict`` observations (``"MultiInputPolicy"``).
+
+    Uses SB3's ``CombinedExtractor`` by default. Arguments as
+    :class:`CategoricalActorCriticPolicy`.
+
+    Examples:
+        >>> import torch
+        >>> from gymnasium import spaces
+        >>> from hlgauss_torch.sb3 import CategoricalMultiInputActorCriticPolicy
+        >>> obs_space = spaces.Dict(
+        ...     {"position": spaces.Box(-1.0, 1.0, (3,)), "velocity": spaces.Box(-1.0, 1.0, (2,))}
+        ... )
+        >>> policy = CategoricalMultiInputActorCriticPolicy(
+        ...     obs_space, spaces.Discrete(4), lambda _: 3e-4, num_bins=21
+        ... )
+        >>> obs = {"position": torch.zeros(5, 3), "velocity": torch.zeros(5, 2)}
+        >>> policy.predict_values(obs).shape, policy.predict_value_logits(obs).shape
+        (torch.Size([5, 1]), torch.Size([5, 21]))
+    """
 
     def __init__(
         self,

@@ -54,16 +54,18 @@ class HLGaussPPO(PPO):
     distribution, nats). Statistics stay on the device until the end of :meth:`train`
     (one sync per call; one per minibatch only with ``target_kl``, which needs it).
 
+    Every other argument (``learning_rate``, ``n_steps``, ``batch_size``, ``n_epochs``,
+    ``gamma``, ``gae_lambda``, ``clip_range``, ``clip_range_vf``, ``normalize_advantage``,
+    ``ent_coef``, ``vf_coef``, ``max_grad_norm``, ``use_sde``, ``sde_sample_freq``,
+    ``rollout_buffer_class``, ``rollout_buffer_kwargs``, ``target_kl``, ``stats_window_size``,
+    ``tensorboard_log``, ``policy_kwargs``, ``verbose``, ``seed``, ``device``,
+    ``_init_setup_model``) is SB3's ``PPO`` argument, in the same position with the same default.
+
     Args:
         policy: ``"MlpPolicy"``, ``"CnnPolicy"`` (``NatureCNN`` for uint8 images of at least
             36x36, :class:`~hlgauss_torch.sb3.policies.MinAtarCNN` otherwise),
             ``"MultiInputPolicy"`` or a policy class.
         env: Environment or its id; ids ``"MinAtar/..."`` are registered on the fly.
-        learning_rate, n_steps, batch_size, n_epochs, gamma, gae_lambda, clip_range,
-            clip_range_vf, normalize_advantage, ent_coef, vf_coef, max_grad_norm, use_sde,
-            sde_sample_freq, rollout_buffer_class, rollout_buffer_kwargs, target_kl,
-            stats_window_size, tensorboard_log, policy_kwargs, verbose, seed, device,
-            _init_setup_model: As in SB3's ``PPO``, same defaults.
         v_min: Lower end of the value support in return units (default -10). May be given
             here or in ``policy_kwargs``, not differently in both.
         v_max: Upper end (default 10). Same rules.

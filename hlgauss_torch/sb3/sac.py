@@ -45,12 +45,31 @@ class CategoricalContinuousCritic(ContinuousCritic):
     critic for ``forward``) over HL-Gauss bins with edges ``linspace(v_min, v_max, K + 1)``,
     so SAC's actor loss is unchanged; :meth:`forward_logits` returns the ``(B, K)`` logits.
 
+    ``observation_space``, ``action_space``, ``net_arch``, ``features_extractor``,
+    ``features_dim``, ``activation_fn``, ``normalize_images``, ``n_critics`` and
+    ``share_features_extractor`` are as in SB3's ``ContinuousCritic``.
+
     Args:
-        observation_space, action_space, net_arch, features_extractor, features_dim,
-            activation_fn, normalize_images, n_critics, share_features_extractor: As SB3's.
         v_min: Lower end of the support (value units, default -10).
         v_max: Upper end (default 10).
         num_bins: Number of bins ``K`` (default 51).
+
+    Examples:
+        >>> import torch
+        >>> from gymnasium import spaces
+        >>> from stable_baselines3.common.torch_layers import FlattenExtractor
+        >>> from hlgauss_torch.sb3 import CategoricalContinuousCritic
+        >>> obs_space, action_space = spaces.Box(-1.0, 1.0, (3,)), spaces.Box(-2.0, 2.0, (1,))
+        >>> critic = CategoricalContinuousCritic(
+        ...     obs_space, action_space, net_arch=[64, 64],
+        ...     features_extractor=FlattenExtractor(obs_space), features_dim=3,
+        ...     v_min=-100.0, v_max=0.0, num_bins=51,
+        ... )
+        >>> obs, actions = torch.zeros(5, 3), torch.zeros(5, 1)
+        >>> [logits.shape for logits in critic.forward_logits(obs, actions)]  # one per critic
+        [torch.Size([5, 51]), torch.Size([5, 51])]
+        >>> [q.shape for q in critic(obs, actions)]  # expected Q-values, as SB3's
+        [torch.Size([5, 1]), torch.Size([5, 1])]
     """
 
     centers: th.Tensor
@@ -119,6 +138,23 @@ class CategoricalSACPolicy(SACPolicy):
 
     Accepts every argument of SB3's ``SACPolicy`` plus ``v_min`` (default -10), ``v_max``
     (default 10) and ``num_bins`` (default 51). The critic optimizer covers the new heads.
+
+    Examples:
+        >>> import torch
+        >>> from gymnasium import spaces
+        >>> from hlgauss_torch.sb3 import CategoricalSACPolicy
+        >>> policy = CategoricalSACPolicy(  # Pendulum-v1's spaces
+        ...     spaces.Box(-8.0, 8.0, (3,)), spaces.Box(-2.0, 2.0, (1,)), lambda _: 3e-4,
+        ...     v_min=-1700.0, v_max=0.0, num_bins=101,
+        ... )
+        >>> obs = torch.zeros(4, 3)
+        >>> actions = policy.actor(obs)  # squashed to [-1, 1], as in SB3
+        >>> actions.shape
+        torch.Size([4, 1])
+        >>> [logits.shape for logits in policy.critic.forward_logits(obs, actions)]
+        [torch.Size([4, 101]), torch.Size([4, 101])]
+        >>> policy.critic_target.centers.shape
+        torch.Size([101])
     """
 
     critic: CategoricalContinuousCritic
@@ -190,6 +226,18 @@ class CategoricalSACCnnPolicy(CategoricalSACPolicy):
 
     ``features_extractor_class=None`` (default) picks
     :func:`~hlgauss_torch.sb3.policies.default_cnn_extractor`.
+
+    Examples:
+        >>> import torch
+        >>> from gymnasium import spaces
+        >>> from hlgauss_torch.sb3 import CategoricalSACCnnPolicy
+        >>> image = spaces.Box(0.0, 1.0, (10, 10, 3))  # small float image, channels-last
+        >>> policy = CategoricalSACCnnPolicy(image, spaces.Box(-1.0, 1.0, (2,)), lambda _: 3e-4)
+        >>> type(policy.critic.features_extractor).__name__
+        'MinAtarCNN'
+        >>> obs = torch.zeros(4, 10, 10, 3)
+        >>> policy.critic.forward_logits(obs, policy.actor(obs))[0].shape
+        torch.Size([4, 51])
     """
 
     def __init__(
@@ -214,7 +262,24 @@ class CategoricalSACCnnPolicy(CategoricalSACPolicy):
 
 
 class CategoricalSACMultiInputPolicy(CategoricalSACPolicy):
-    """:class:`CategoricalSACPolicy` for ``Dict`` observations; keyword arguments only."""
+    """:class:`CategoricalSACPolicy` for ``Dict`` observations; keyword arguments only.
+
+    Uses SB3's ``CombinedExtractor`` by default.
+
+    Examples:
+        >>> import torch
+        >>> from gymnasium import spaces
+        >>> from hlgauss_torch.sb3 import CategoricalSACMultiInputPolicy
+        >>> obs_space = spaces.Dict(
+        ...     {"position": spaces.Box(-1.0, 1.0, (3,)), "goal": spaces.Box(-1.0, 1.0, (3,))}
+        ... )
+        >>> policy = CategoricalSACMultiInputPolicy(
+        ...     obs_space, spaces.Box(-1.0, 1.0, (2,)), lambda _: 3e-4, num_bins=21
+        ... )
+        >>> obs = {"position": torch.zeros(4, 3), "goal": torch.zeros(4, 3)}
+        >>> [q.shape for q in policy.critic(obs, policy.actor(obs))]
+        [torch.Size([4, 1]), torch.Size([4, 1])]
+    """
 
     def __init__(
         self,
@@ -260,6 +325,20 @@ class HLGaussSAC(SAC):
 
     References:
         Farebrother et al. 2024, arXiv 2403.03950. Haarnoja et al. 2018, arXiv 1801.01290.
+
+    Examples:
+        >>> from hlgauss_torch.sb3 import HLGaussSAC
+        >>> model = HLGaussSAC(  # Pendulum's returns lie in about [-1700, 0]
+        ...     "MlpPolicy", "Pendulum-v1", v_min=-1700.0, v_max=0.0, num_bins=101,
+        ...     buffer_size=1_000, learning_starts=48, batch_size=32,
+        ...     policy_kwargs=dict(net_arch=[64, 64]), seed=0,
+        ... )
+        >>> obs = model.policy.obs_to_tensor(model.env.reset())[0]
+        >>> [logits.shape for logits in model.critic.forward_logits(obs, model.actor(obs))]
+        [torch.Size([1, 101]), torch.Size([1, 101])]
+        >>> model = model.learn(total_timesteps=64)  # 16 gradient steps after learning_starts
+        >>> model.num_timesteps
+        64
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
