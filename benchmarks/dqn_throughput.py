@@ -23,35 +23,13 @@ from typing import Any
 import torch
 
 from benchmarks._common import environment, quick_mode, write_outputs
+from hlgauss_torch.sb3.hyperparams import cartpole_dqn_kwargs, minatar_dqn_kwargs
 
 CANDIDATES = ("sb3_dqn", "hl_gauss", "two_hot", "c51", "mse")
 ENVS: dict[str, dict[str, Any]] = {
-    "CartPole-v1": dict(
-        policy="MlpPolicy",
-        learning_rate=2.3e-3,
-        batch_size=64,
-        buffer_size=100_000,
-        learning_starts=1000,
-        gamma=0.99,
-        target_update_interval=10,
-        train_freq=256,
-        gradient_steps=128,
-        exploration_fraction=0.16,
-        exploration_final_eps=0.04,
-        policy_kwargs=dict(net_arch=[256, 256]),
-    ),
+    "CartPole-v1": dict(policy="MlpPolicy", **cartpole_dqn_kwargs()),
     "MinAtar/Breakout-v1": dict(
-        policy="CnnPolicy",
-        learning_rate=2.5e-4,
-        batch_size=32,
-        buffer_size=100_000,
-        learning_starts=1000,
-        gamma=0.99,
-        target_update_interval=1000,
-        train_freq=4,
-        gradient_steps=1,
-        exploration_fraction=0.1,
-        exploration_final_eps=0.01,
+        policy="CnnPolicy", **(minatar_dqn_kwargs() | dict(learning_starts=1000))
     ),
 }
 SUPPORT = {"CartPole-v1": (0.0, 100.0), "MinAtar/Breakout-v1": (-10.0, 10.0)}

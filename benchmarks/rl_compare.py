@@ -31,6 +31,7 @@ import numpy as np
 
 from benchmarks._common import RawStore, environment, progress, quick_mode, write_outputs
 from benchmarks.stats import iqm, probability_of_improvement, stratified_bootstrap_ci
+from hlgauss_torch.sb3.hyperparams import cartpole_dqn_kwargs, minatar_dqn_kwargs
 
 LOSSES = ("mse", "huber", "hl_gauss", "two_hot", "c51")
 GAMES = (
@@ -41,39 +42,11 @@ GAMES = (
     "MinAtar/SpaceInvaders-v1",
 )
 
-CARTPOLE: dict[str, Any] = dict(  # rl-zoo3 hyperparams/dqn.yml
-    policy="MlpPolicy",
-    learning_rate=2.3e-3,
-    batch_size=64,
-    buffer_size=100_000,
-    learning_starts=1000,
-    gamma=0.99,
-    target_update_interval=10,
-    train_freq=256,
-    gradient_steps=128,
-    exploration_fraction=0.16,
-    exploration_final_eps=0.04,
-    policy_kwargs=dict(net_arch=[256, 256]),
-    v_min=0.0,
-    v_max=100.0,
-    num_bins=51,
+CARTPOLE: dict[str, Any] = dict(
+    policy="MlpPolicy", v_min=0.0, v_max=100.0, num_bins=51, **cartpole_dqn_kwargs()
 )
 MINATAR: dict[str, Any] = dict(
-    policy="CnnPolicy",
-    learning_rate=2.5e-4,
-    batch_size=32,
-    buffer_size=100_000,
-    learning_starts=5000,
-    gamma=0.99,
-    target_update_interval=1000,
-    train_freq=4,
-    gradient_steps=1,
-    exploration_fraction=0.2,
-    exploration_final_eps=0.01,
-    optimize_memory_usage=False,
-    v_min=-10.0,
-    v_max=10.0,
-    num_bins=51,
+    policy="CnnPolicy", v_min=-10.0, v_max=10.0, num_bins=51, **minatar_dqn_kwargs()
 )
 FULL_STEPS = {"CartPole-v1": 50_000, "MinAtar": 50_000}
 QUICK_STEPS = {"CartPole-v1": 1_500, "MinAtar": 1_500}

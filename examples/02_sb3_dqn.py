@@ -19,7 +19,7 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.logger import configure
 
 from hlgauss_torch import return_range
-from hlgauss_torch.sb3 import HLGaussDQN
+from hlgauss_torch.sb3 import HLGaussDQN, cartpole_dqn_kwargs, minatar_dqn_kwargs
 
 QUICK = os.environ.get("HLGAUSS_QUICK", "") not in ("", "0")
 CARTPOLE_STEPS = 2_000 if QUICK else 50_000
@@ -33,6 +33,10 @@ workdir = Path(tempfile.mkdtemp())
 
 # %%
 v_min, v_max = return_range(0.0, 1.0, 0.99)
+kwargs = cartpole_dqn_kwargs()  # rl-zoo3's: 128 gradient steps every 256 env steps, ...
+if QUICK:
+    kwargs["learning_starts"] = 200
+print(kwargs)
 model = HLGaussDQN(
     "MlpPolicy",
     "CartPole-v1",
@@ -40,18 +44,8 @@ model = HLGaussDQN(
     v_min=v_min,
     v_max=v_max,
     num_bins=51,
-    learning_rate=2.3e-3,
-    batch_size=64,
-    buffer_size=100_000,
-    learning_starts=200 if QUICK else 1000,
-    gamma=0.99,
-    target_update_interval=10,
-    train_freq=256,
-    gradient_steps=128,
-    exploration_fraction=0.16,
-    exploration_final_eps=0.04,
-    policy_kwargs=dict(net_arch=[256, 256]),
     seed=0,
+    **kwargs,
 )
 # log SB3's keys and ours to a CSV file we can read back
 model.set_logger(configure(str(workdir / "cartpole"), ["csv"]))
@@ -116,20 +110,10 @@ plt.show()
 # support) is ample.
 
 # %%
-minatar = HLGaussDQN(
-    "CnnPolicy",
-    "MinAtar/Breakout-v1",
-    loss="hl_gauss",
-    learning_rate=2.5e-4,
-    batch_size=32,
-    learning_starts=500 if QUICK else 5000,
-    train_freq=4,
-    target_update_interval=1000,
-    exploration_fraction=0.2,
-    exploration_final_eps=0.01,
-    buffer_size=100_000,
-    seed=0,
-)
+kwargs = minatar_dqn_kwargs()  # Adam 2.5e-4, batch 32, one update every 4 steps, ...
+if QUICK:
+    kwargs["learning_starts"] = 500
+minatar = HLGaussDQN("CnnPolicy", "MinAtar/Breakout-v1", loss="hl_gauss", seed=0, **kwargs)
 print(minatar.q_net.features_extractor)
 minatar.learn(MINATAR_STEPS)
 print("greedy return:", evaluate_policy(minatar, minatar.get_env(), n_eval_episodes=5))

@@ -23,19 +23,6 @@ if TYPE_CHECKING:
 
 QUICK = os.environ.get("HLGAUSS_QUICK", "") not in ("", "0")
 
-# rl-zoo3's tuned DQN hyper-parameters for CartPole-v1 (hyperparams/dqn.yml).
-ZOO_CARTPOLE: dict[str, Any] = dict(
-    learning_rate=2.3e-3,
-    batch_size=64,
-    buffer_size=100_000,
-    learning_starts=1000,
-    gamma=0.99,
-    target_update_interval=10,
-    train_freq=256,
-    gradient_steps=128,
-    exploration_fraction=0.16,
-    exploration_final_eps=0.04,
-)
 LOSSES: dict[DQNLoss, str] = {"hl_gauss": "HL-Gauss (cross-entropy)", "mse": "MSE (regression)"}
 
 
@@ -44,10 +31,10 @@ def _run(loss: DQNLoss, steps: int, seed: int, progress: bool) -> dict[str, Any]
     from stable_baselines3.common.evaluation import evaluate_policy
     from stable_baselines3.common.monitor import Monitor
 
-    from hlgauss_torch.sb3 import HLGaussDQN
+    from hlgauss_torch.sb3 import HLGaussDQN, cartpole_dqn_kwargs
 
     env = Monitor(gym.make("CartPole-v1"))
-    kwargs: dict[str, Any] = dict(ZOO_CARTPOLE)
+    kwargs = cartpole_dqn_kwargs()  # rl-zoo3's tuned settings
     if QUICK:
         kwargs.update(learning_starts=100, train_freq=16, gradient_steps=8)
     model = HLGaussDQN(
@@ -57,7 +44,6 @@ def _run(loss: DQNLoss, steps: int, seed: int, progress: bool) -> dict[str, Any]
         v_min=0.0,
         v_max=100.0,
         num_bins=51,
-        policy_kwargs=dict(net_arch=[256, 256]),
         seed=seed,
         **kwargs,
     )

@@ -24,6 +24,7 @@ from hlgauss_torch.sb3 import (
     CategoricalQNetwork,
     HLGaussDQN,
     MinAtarCNN,
+    cartpole_dqn_kwargs,
     register_minatar_envs,
 )
 
@@ -386,18 +387,8 @@ def test_hlgauss_dqn_learns_cartpole() -> None:
         v_min=0.0,
         v_max=100.0,
         num_bins=51,
-        learning_rate=2.3e-3,
-        batch_size=64,
-        buffer_size=100_000,
-        learning_starts=1000,
-        gamma=0.99,
-        target_update_interval=10,
-        train_freq=256,
-        gradient_steps=128,
-        exploration_fraction=0.16,
-        exploration_final_eps=0.04,
-        policy_kwargs=dict(net_arch=[256, 256]),
         seed=0,
+        **cartpole_dqn_kwargs(),
     )
     model.learn(8_000)
     mean, _ = evaluate_policy(model, Monitor(gym.make("CartPole-v1")), n_eval_episodes=10)

@@ -19,6 +19,7 @@ except ImportError as e:  # pragma: no cover - exercised in a subprocess by the 
 
 from .common import register_minatar_envs
 from .dqn import LOSSES, HLGaussDQN
+from .hyperparams import cartpole_dqn_kwargs, minatar_dqn_kwargs
 from .policies import (
     CategoricalActorCriticCnnPolicy,
     CategoricalActorCriticPolicy,
@@ -59,7 +60,9 @@ __all__ = [
     "HLGaussPPO",
     "HLGaussSAC",
     "MinAtarCNN",
+    "cartpole_dqn_kwargs",
     "default_cnn_extractor",
     "make_centers",
+    "minatar_dqn_kwargs",
     "register_minatar_envs",
 ]
