@@ -136,7 +136,8 @@ def _prepare_target(
     return target, mask, weight
 
 
-def _reduce(loss: Tensor, reduction: str, weight: Tensor | None, mask: Tensor | None) -> Tensor:
+def _weigh_and_mask(loss: Tensor, weight: Tensor | None, mask: Tensor | None) -> Tensor:
+    """Per-element ``weight * loss``, exactly 0 where ``mask`` is False (``where``, not ``*``)."""
     if weight is not None:
         w = weight.to(loss.dtype)
         if mask is not None:
@@ -144,13 +145,7 @@ def _reduce(loss: Tensor, reduction: str, weight: Tensor | None, mask: Tensor | 
         loss = loss * w
     if mask is not None:
         loss = torch.where(mask, loss, torch.zeros((), dtype=loss.dtype, device=loss.device))
-    if reduction == "none":
-        return loss
-    if reduction == "sum":
-        return loss.sum()
-    if mask is not None:
-        return loss.sum() / mask.sum().clamp_min(1).to(loss.dtype)
-    return loss.mean()
+    return loss
 
 
 # --------------------------------------------------------------------------------------------
@@ -297,7 +292,7 @@ def _finish(
 ) -> Tensor:
     if not fold.per_row:
         return out
-    return _reduce(out.reshape(batch), "none", weight, mask)
+    return _weigh_and_mask(out.reshape(batch), weight, mask)
 
 
 # --------------------------------------------------------------------------------------------
