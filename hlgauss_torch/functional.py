@@ -166,18 +166,33 @@ def _no_autocast(device_type: str) -> contextlib.AbstractContextManager[Any]:
     return contextlib.nullcontext()
 
 
+def _may_overwrite_saved() -> bool:
+    """Whether the running backward may reuse saved buffers in place.
+
+    Only when autograd will not run through this graph again (no ``retain_graph=True``, as
+    ``gradcheck`` and repeated ``autograd.grad`` calls use). Reads a private autograd query;
+    if it is unavailable, or while tracing for ``torch.compile``, the safe answer is no.
+    """
+    if torch.compiler.is_compiling():
+        return False
+    try:
+        return not torch._C._autograd._get_current_graph_task_keep_graph()
+    except (AttributeError, RuntimeError):  # pragma: no cover - other torch versions
+        return False
+
+
 class _WindowCrossEntropy(torch.autograd.Function):
     """``sum_{n, j} nw[n, j] * log_softmax(l)[n, start[n] + j]`` (or one value per row).
 
     ``nw = -r_n p_n`` holds the target probabilities of a window of ``k`` adjacent bins per row,
-    pre-multiplied by the reduction's row factors ``r_n`` (``1/N`` for a mean). Forward: the
-    window is read as ``N`` contiguous runs of the flattened logits (``unfold`` view +
-    ``index_select``) into a ``dot``, then one ``log_softmax`` gives the log-normaliser; the
-    log-probabilities are freed on return.
-    Backward: ``r_n softmax(l_n) + nw_n`` (``softmax - p`` per row), recomputed from the saved
-    logits and written with a chunked ``scatter_add_``; nothing saved is modified, so
-    ``retain_graph=True`` and ``gradcheck`` work. Peak extra memory is about one copy of the
-    logits.
+    pre-multiplied by the reduction's row factors ``r_n`` (``1/N`` for a mean). Forward: one
+    ``log_softmax``, whose window is read as ``N`` contiguous runs of the flattened
+    log-probabilities (``unfold`` view + ``index_select``) into a ``dot``. Backward:
+    ``r_n softmax(l_n) + nw_n`` (``softmax - p`` per row): the saved log-probabilities are
+    exponentiated in place (so the gradient is the only ``(N, K)`` buffer, about 1.3-1.6x the
+    logits in peak memory) unless the graph is retained (``retain_graph=True``, ``gradcheck``),
+    in which case they are copied first and a second backward stays correct. The window is
+    added with a chunked ``scatter_add_``.
     """
 
     @staticmethod
@@ -187,24 +202,11 @@ class _WindowCrossEntropy(torch.autograd.Function):
         n, k = nw.shape
         num_bins = logits.shape[1]
         flat_start = torch.arange(0, n * num_bins, num_bins, device=start.device).add_(start)
-        # sum_j nw_j log_softmax(l)_j = sum_j nw_j l_j + r lse(l), as sum_j nw_j = -r. The window
-        # is read from the logits and freed before the log-probs exist (lower peak memory).
-        win = logits.view(-1).unfold(0, k, 1).index_select(0, flat_start)
-        dot = (win * nw).sum(-1) if per_row else torch.dot(win.view(-1), nw.view(-1))
-        del win
         logp = torch.log_softmax(logits, dim=-1)
-        # lse = l_c - log_softmax(l)_c at the window's centre column c (near the target, where
-        # |log p| is small, so the difference loses the least precision)
-        centre = (start + k // 2).unsqueeze(-1)
-        lse = (logits.gather(1, centre) - logp.gather(1, centre)).squeeze(-1)
-        del logp
-        if per_row:
-            out = dot + lse
-        elif scale is not None:
-            out = dot + scale * lse.sum()
-        else:
-            out = dot - torch.dot(nw.sum(-1), lse)
-        ctx.save_for_backward(logits, start, nw)
+        win = logp.view(-1).unfold(0, k, 1).index_select(0, flat_start)
+        out = (win * nw).sum(-1) if per_row else torch.dot(win.view(-1), nw.view(-1))
+        del win
+        ctx.save_for_backward(logp, start, nw)
         ctx.scale, ctx.per_row = scale, per_row
         return out
 
@@ -213,9 +215,9 @@ class _WindowCrossEntropy(torch.autograd.Function):
     def backward(  # type: ignore[override]
         ctx: Any, g: Tensor
     ) -> tuple[Tensor, None, None, None, None]:
-        logits, start, nw = ctx.saved_tensors
+        logp, start, nw = ctx.saved_tensors
         n, k = nw.shape
-        grad = torch.softmax(logits, dim=-1)
+        grad = logp.exp_() if _may_overwrite_saved() else logp.exp()  # softmax
         if ctx.per_row:
             g = g.unsqueeze(-1)
             grad.mul_(g)

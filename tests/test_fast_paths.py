@@ -154,3 +154,21 @@ def test_window_path_compiles_fullgraph(monkeypatch: pytest.MonkeyPatch) -> None
     (g_e,) = torch.autograd.grad(out_e, logits)
     torch.testing.assert_close(out_c, out_e, rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(g_c, g_e, rtol=1e-5, atol=1e-7)
+
+
+def test_in_place_backward_is_used_only_when_the_graph_is_freed(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # The window path reuses its saved log-probabilities as the gradient, except when the
+    # graph is retained; then repeated backward passes must agree.
+    monkeypatch.setattr(functional, "DENSE_MAX_LOGITS", 0)
+    loss = HLGaussLoss(-3.0, 3.0, 41)
+    logits = torch.randn(50, 41, requires_grad=True)
+    y = torch.randn(50)
+    out = loss(logits, y)
+    grads = [torch.autograd.grad(out, logits, retain_graph=True)[0] for _ in range(3)]
+    last = torch.autograd.grad(out, logits)[0]  # frees the graph: in-place path
+    for g in grads:
+        torch.testing.assert_close(g, last)
+    with pytest.raises(RuntimeError):  # the graph is gone, as for any autograd graph
+        torch.autograd.grad(out, logits)
