@@ -114,6 +114,8 @@ def main(argv: list[str] | None = None) -> None:
     for nb, row in zip(bins, grid):
         ax.plot(ratios, row, marker="o", label=f"{nb} bins")
     ax.set_xscale("log")
+    ax.set_xticks(list(ratios), [f"{r:g}" for r in ratios])
+    ax.minorticks_off()
     ax.set_xlabel("sigma / bin width")
     ax.set_ylabel("held-out RMSE")
     ax.axhline(rep["mse"][0], color="k", ls="--", lw=1, label="MSE (scalar head)")
