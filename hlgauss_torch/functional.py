@@ -402,7 +402,11 @@ def _hl_gauss_window_accurate(
 
 
 def _hl_gauss_window_fast(
-    y: Tensor, edges: Tensor, sigma: float, window: int, bin_width: float | None
+    y: Tensor,
+    edges: Tensor,
+    sigma: float,
+    window: int,
+    uniform: tuple[float, float] | None,
 ) -> tuple[Tensor | None, Tensor]:
     """The clipped loss's target: ``erf`` differences in a window (or dense), few ops.
 
@@ -410,29 +414,33 @@ def _hl_gauss_window_fast(
     the window, so the normaliser never underflows and each bin mass is exact to float32
     resolution in absolute terms, which is all the loss and its gradient see. (The relative
     precision of far-tail masses, kept by :func:`hl_gauss_probs`, does not matter here.)
-    Uniform supports (``bin_width`` given) locate the window arithmetically.
+    Uniform supports (``uniform = (e_0, w)``) clamp with Python numbers and find the window's
+    first bin arithmetically instead of by binary search.
     """
     num_bins = edges.numel() - 1
     c = _INV_SQRT2 / sigma
     e = edges.to(y.dtype)
-    y = torch.clamp(y, e[0], e[-1])
+    if uniform is not None:
+        lo, width = uniform
+        y = torch.clamp(y, lo, lo + num_bins * width)
+    else:
+        y = torch.clamp(y, e[0], e[-1])
+    # Standardised edges are always (e_j - y) * c from the stored edges: e_j - y is exact for
+    # edges near y, where the mass is (an arithmetic e_0 + j w would lose ~K ulps there).
     if window >= num_bins:
         x = torch.sub(e, y.unsqueeze(-1)).mul_(c)
         start = None
     else:
         half = window // 2
         y_idx = torch.nan_to_num(y, nan=0.0)
-        if bin_width is not None:
-            pos = torch.sub(y_idx, e[0]).mul_(1.0 / bin_width).floor_().sub_(half)
+        if uniform is not None:
+            lo, width = uniform
+            pos = torch.sub(y_idx, lo).mul_(1.0 / width).floor_().sub_(half)
             start = pos.clamp_(0, num_bins - window).long()
-            # standardised window edges: (e_0 + w (start + j) - y) / (sigma sqrt 2)
-            base = torch.sub(e[0], y).add_(start.to(y.dtype), alpha=bin_width).mul_(c)
-            offsets = torch.arange(window + 1, device=y.device, dtype=y.dtype) * (bin_width * c)
-            x = base.unsqueeze(-1) + offsets
         else:
             start = (_bin_index(y_idx, e) - half).clamp(0, num_bins - window)
-            cols = start.unsqueeze(-1) + torch.arange(window + 1, device=y.device)
-            x = torch.sub(e[cols], y.unsqueeze(-1)).mul_(c)
+        cols = start.unsqueeze(-1) + torch.arange(window + 1, device=y.device)
+        x = torch.sub(e[cols], y.unsqueeze(-1)).mul_(c)
     x.erf_()
     p = torch.diff(x, dim=-1)
     return start, p.div_(p.sum(-1, keepdim=True))
@@ -497,7 +505,7 @@ def hl_gauss_loss(
     validate_args: bool = True,
     window: int | None = None,
     min_width: float | None = None,
-    bin_width: float | None = None,
+    uniform: tuple[float, float] | None = None,
 ) -> Tensor:
     """HL-Gauss cross-entropy ``CE(p(y), logits)`` (paper §3.1, eq. 3.1).
 
@@ -521,7 +529,8 @@ def hl_gauss_loss(
         validate_args: ``False`` skips the NaN check (which costs a device sync).
         window: Bins computed per target (default: enough for 6 sigma on each side).
         min_width: Narrowest bin width (default: computed from ``edges``).
-        bin_width: The bin width if ``edges`` are uniform (a faster path; the modules pass it).
+        uniform: ``(edges[0], bin_width)`` as Python numbers if ``edges`` are uniform (a
+            faster path with fewer device ops; the modules pass it).
 
     Returns:
         The loss in at least float32: a scalar, or ``(*batch)`` for ``reduction="none"``.
@@ -549,13 +558,13 @@ def hl_gauss_loss(
         if mask is not None:
             t = torch.where(mask.reshape(-1), t, torch.zeros((), dtype=dtype, device=t.device))
         if min_width is None:
-            min_width = bin_width if bin_width is not None else _min_width(edges)
+            min_width = uniform[1] if uniform is not None else _min_width(edges)
         if window is None:
             window = _window_size(sigma, min_width, num_bins)
         if flat.numel() <= DENSE_MAX_LOGITS:
             window = num_bins
         if out_of_range == "clip":
-            start, p = _hl_gauss_window_fast(t, edges, sigma, window, bin_width)
+            start, p = _hl_gauss_window_fast(t, edges, sigma, window, uniform)
         else:
             start, p = _hl_gauss_window_accurate(t, edges, sigma, window, out_of_range, min_width)
         fold = _Folded(flat.shape[0], reduction, weight, mask, dtype)
@@ -625,7 +634,7 @@ def two_hot_loss(
     mask: Tensor | None = None,
     nan_policy: NanPolicy = "raise",
     validate_args: bool = True,
-    spacing: float | None = None,
+    uniform: tuple[float, float] | None = None,
 ) -> Tensor:
     """Two-Hot cross-entropy (paper §3.1; MuZero's value loss).
 
@@ -638,8 +647,8 @@ def two_hot_loss(
         mask: As in :func:`hl_gauss_loss`.
         nan_policy: As in :func:`hl_gauss_loss`.
         validate_args: As in :func:`hl_gauss_loss`.
-        spacing: The distance between atoms if they are uniform (a faster path; the module
-            passes it).
+        uniform: ``(locations[0], spacing)`` as Python numbers if the atoms are uniform (a
+            faster path; the module passes it).
 
     Returns:
         The loss in at least float32.
@@ -663,8 +672,8 @@ def two_hot_loss(
         t = target.reshape(-1).to(dtype)
         if mask is not None:
             t = torch.where(mask.reshape(-1), t, torch.zeros((), dtype=dtype, device=t.device))
-        if spacing is not None:  # uniform atoms: locate the pair arithmetically
-            z0 = locations[0].to(dtype)
+        if uniform is not None:  # uniform atoms: locate the pair arithmetically
+            z0, spacing = uniform
             pos = torch.sub(t, z0).mul_(1.0 / spacing).clamp_(0, num_bins - 1)
             lower = torch.nan_to_num(pos, nan=0.0).floor_().clamp_(max=num_bins - 2)
             frac = pos.sub_(lower)
@@ -738,10 +747,15 @@ def categorical_projection(
         else:
             g = torch.as_tensor(discounts, dtype=dtype, device=q.device)
         z = locations.to(dtype)
-        tz = torch.clamp(r.unsqueeze(-1) + (g * (1.0 - d)).unsqueeze(-1) * z, z[0], z[-1])
-        lower = (torch.bucketize(tz.contiguous(), z, right=True) - 1).clamp(0, k - 2)
+        gz = (g * (1.0 - d)).unsqueeze(-1) * z  # (*batch, K)
+        r = r.unsqueeze(-1)
+        tz = torch.clamp(r + gz, z[0], z[-1])
+        tz_idx = torch.nan_to_num(tz, nan=0.0).contiguous()
+        lower = (torch.bucketize(tz_idx, z, right=True) - 1).clamp(0, k - 2)
         z_lo, z_hi = z[lower], z[lower + 1]
-        frac = ((tz - z_lo) / (z_hi - z_lo)).clamp(0.0, 1.0)
+        # Tz - z_lo as r + (gamma z_j - z_lo): no cancellation of r against a large |z| (exact
+        # for gamma = 1); clamping the ratio handles the clamped ends.
+        frac = ((r + (gz - z_lo)) / (z_hi - z_lo)).clamp_(0.0, 1.0)
         out = torch.zeros_like(q)
         out.scatter_add_(-1, lower, q * (1.0 - frac))
         out.scatter_add_(-1, lower + 1, q * frac)

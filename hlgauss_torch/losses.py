@@ -177,7 +177,7 @@ class HLGaussLoss(_CategoricalLoss):
         self._min_width = F._min_width(edges)
         self._window = F._window_size(self.sigma, self._min_width, k)
         # Uniform edges (built from the range) take the arithmetic fast path.
-        self._bin_width = mean_width if support is None else None
+        self._uniform = (float(edges[0]), mean_width) if support is None else None
         self._register(edges, bin_centers(edges))
 
     @property
@@ -209,7 +209,7 @@ class HLGaussLoss(_CategoricalLoss):
             validate_args=self.validate_args,
             window=self._window,
             min_width=self._min_width,
-            bin_width=self._bin_width,
+            uniform=self._uniform,
         )
 
     def transform_to_probs(self, target: Tensor) -> Tensor:
@@ -270,9 +270,8 @@ class TwoHotLoss(_CategoricalLoss):
         )
         self.nan_policy: NanPolicy = nan_policy
         self.validate_args = validate_args
-        self._spacing = (
-            float(atoms[-1] - atoms[0]) / (atoms.numel() - 1) if support is None else None
-        )
+        spacing = float(atoms[-1] - atoms[0]) / (atoms.numel() - 1)
+        self._uniform = (float(atoms[0]), spacing) if support is None else None
         self._register(atoms, atoms.clone())
 
     def forward(
@@ -292,7 +291,7 @@ class TwoHotLoss(_CategoricalLoss):
             mask=mask,
             nan_policy=self.nan_policy,
             validate_args=self.validate_args,
-            spacing=self._spacing,
+            uniform=self._uniform,
         )
 
     def transform_to_probs(self, target: Tensor) -> Tensor:
