@@ -103,7 +103,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--steps", type=int, default=2_000 if QUICK else 50_000)
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0] if QUICK else [0, 1])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0], help="e.g. --seeds 0 1 2")
     parser.add_argument("--plot", type=Path, default=Path("hlgauss_demo.png"))
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bars")
     args = parser.parse_args(argv)
