@@ -439,8 +439,9 @@ def _hl_gauss_window_fast(
             start = pos.clamp_(0, num_bins - window).long()
         else:
             start = (_bin_index(y_idx, e) - half).clamp(0, num_bins - window)
-        cols = start.unsqueeze(-1) + torch.arange(window + 1, device=y.device)
-        x = torch.sub(e[cols], y.unsqueeze(-1)).mul_(c)
+        # the window's edges as contiguous runs of the edge vector (no (N, k) index tensor)
+        win_edges = e.unfold(0, window + 1, 1).index_select(0, start)
+        x = win_edges.sub_(y.unsqueeze(-1)).mul_(c)
     x.erf_()
     p = torch.diff(x, dim=-1)
     return start, p.div_(p.sum(-1, keepdim=True))
