@@ -258,6 +258,11 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--seeds", type=int, default=None)
+    ap.add_argument(
+        "--no-train",
+        action="store_true",
+        help="only summarise the runs already saved for the first --seeds seeds",
+    )
     args = ap.parse_args(argv)
     quick = quick_mode(args.quick)
     games = GAMES[:2] if quick else GAMES
@@ -266,6 +271,8 @@ def main(argv: list[str] | None = None) -> None:
     # seed-major order: an interrupted run still has every loss for the first seeds
     jobs = [(g, lo, s, quick) for s in range(seeds) for g in games for lo in LOSSES]
     todo = [j for j in jobs if not store.has(f"{j[0].replace('/', '_')}__{j[1]}__{j[2]}")]
+    if args.no_train:
+        todo = []
     start = time.perf_counter()
     if todo:
         ctx = mp.get_context("spawn")
@@ -274,7 +281,7 @@ def main(argv: list[str] | None = None) -> None:
                 pool.imap_unordered(run_one, todo), total=len(todo), desc="rl runs"
             ):
                 store.save(key, rec)
-    records = store.load_all()
+    records = [r for r in store.load_all() if r["seed"] < seeds]
     randoms = {g: random_score(g, 3 if quick else 20) for g in games}
     summary, table = summarise(records, games, randoms, seeds)
     cfgs = {
