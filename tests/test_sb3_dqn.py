@@ -1,7 +1,6 @@
 from __future__ import annotations
 
 import sys
-from collections.abc import Iterator
 from typing import Any
 
 import gymnasium as gym
@@ -31,15 +30,6 @@ from hlgauss_torch.sb3 import (
 CATEGORICAL = ["hl_gauss", "two_hot", "c51", "mse_categorical"]
 TINY: dict[str, Any] = dict(learning_starts=40, batch_size=16, buffer_size=1000, train_freq=4)
 SMALL_NET: dict[str, Any] = dict(net_arch=[32])
-
-
-@pytest.fixture(autouse=True)
-def one_thread() -> Iterator[None]:
-    """Small networks run fastest on one thread; more oversubscribe a shared 2-core runner."""
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
 
 
 def tiny_dqn(env: Any = "CartPole-v1", **kwargs: Any) -> HLGaussDQN:

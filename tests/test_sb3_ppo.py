@@ -1,6 +1,5 @@
 from __future__ import annotations
 
-from collections.abc import Iterator
 from typing import Any
 
 import gymnasium as gym
@@ -26,15 +25,6 @@ from hlgauss_torch.sb3 import (
 )
 
 TINY: dict[str, Any] = dict(n_steps=32, batch_size=32, n_epochs=2, seed=0)
-
-
-@pytest.fixture(autouse=True)
-def one_thread() -> Iterator[None]:
-    """Small networks run fastest on one thread; more oversubscribe a shared 2-core runner."""
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
 
 
 def tiny_ppo(env: Any = "CartPole-v1", **kwargs: Any) -> HLGaussPPO:

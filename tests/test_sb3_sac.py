@@ -1,6 +1,5 @@
 from __future__ import annotations
 
-from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -16,14 +15,6 @@ from test_sb3_common import DictEnv, collecting_logger
 
 from hlgauss_torch import HLGaussLoss
 from hlgauss_torch.sb3 import CategoricalContinuousCritic, HLGaussSAC
-
-
-@pytest.fixture(autouse=True)
-def one_thread() -> Iterator[None]:
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
 
 
 def tiny_sac(env: Any = "Pendulum-v1", **kwargs: Any) -> HLGaussSAC:
