@@ -240,8 +240,8 @@ def plot(records: list[dict[str, Any]], games: tuple[str, ...], path: Any) -> No
                     continue
                 ret = np.asarray(r["episode_returns"])
                 k = max(1, min(20, ret.size // 10))
-                smooth = np.convolve(ret, np.ones(k) / k, mode="same")
-                curves.append(np.interp(grid, r["episode_end_steps"], smooth))
+                smooth = np.convolve(ret, np.ones(k) / k, mode="valid")  # trailing average
+                curves.append(np.interp(grid, r["episode_end_steps"][k - 1 :], smooth))
             if curves:
                 ax.plot(grid, np.mean(curves, 0), label=lo)
         ax.set_title(g.replace("MinAtar/", ""), fontsize=10)
