@@ -1,0 +1,49 @@
+"""The quick mode of every evidence and throughput script runs and writes its results."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results"
+
+pytest.importorskip("sklearn")
+pytest.importorskip("matplotlib")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("module", "keys"),
+    [
+        ("noisy_targets", {"config", "environment", "summary", "runs"}),
+        ("ablations", {"config", "environment", "grid_rmse", "representation", "runs"}),
+        ("nonstationarity", {"config", "environment", "summary", "runs"}),
+        ("rl_compare", {"config", "environment", "summary", "runs"}),
+        ("dqn_throughput", {"config", "environment", "summary", "runs"}),
+    ],
+)
+def test_quick_mode_writes_results(module: str, keys: set[str]) -> None:
+    if module in ("rl_compare", "dqn_throughput"):
+        pytest.importorskip("stable_baselines3")
+        pytest.importorskip("minatar")
+    env = {**os.environ, "HLGAUSS_QUICK": "1", "MPLBACKEND": "Agg"}
+    proc = subprocess.run(
+        [sys.executable, "-m", f"benchmarks.{module}", "--quick"],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    payload = json.loads((RESULTS / f"{module}_quick.json").read_text())
+    assert keys <= payload.keys()
+    assert payload["runs"], "no runs recorded"
+    assert (RESULTS / f"{module}_quick.md").read_text().startswith("# ")
