@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
+from typing import Any
 
 from torch import Tensor, nn
 
@@ -55,6 +56,10 @@ def _resolve_support(
     return out
 
 
+def _refresh_after_load(module: _CategoricalLoss, incompatible_keys: Any) -> None:
+    module._refresh()
+
+
 class _CategoricalLoss(nn.Module):
     """Shared readout, buffers and validation for the categorical losses."""
 
@@ -65,10 +70,17 @@ class _CategoricalLoss(nn.Module):
         super().__init__()
         F.check_choice("reduction", reduction, F._REDUCTIONS)
         self.reduction: Reduction = reduction
+        # Cached Python numbers derived from the buffers (window size, uniform spacing) are
+        # recomputed after ``load_state_dict``, so loading another support cannot leave them
+        # stale.
+        self.register_load_state_dict_post_hook(_refresh_after_load)
 
     def _register(self, support: Tensor, centers: Tensor) -> None:
         self.register_buffer("support", support)
         self.register_buffer("centers", centers)
+
+    def _refresh(self) -> None:
+        """Recomputes the cached numbers from the buffers (after ``load_state_dict``)."""
 
     @property
     def num_bins(self) -> int:
@@ -174,11 +186,28 @@ class HLGaussLoss(_CategoricalLoss):
         self.out_of_range: OutOfRange = out_of_range
         self.nan_policy: NanPolicy = nan_policy
         self.validate_args = validate_args
+        # Uniform edges (built from the range) take the arithmetic fast path.
+        self._is_uniform = support is None
+        self._register(edges, bin_centers(edges))
+        self._refresh()
+
+    def _refresh(self) -> None:
+        """Window size, smallest width and uniform spacing from ``support`` and ``sigma``."""
+        edges = self.support
+        k = edges.numel() - 1
         self._min_width = F._min_width(edges)
         self._window = F._window_size(self.sigma, self._min_width, k)
-        # Uniform edges (built from the range) take the arithmetic fast path.
-        self._uniform = (float(edges[0]), mean_width) if support is None else None
-        self._register(edges, bin_centers(edges))
+        lo, hi = float(edges[0]), float(edges[-1])
+        self._uniform = (lo, (hi - lo) / k) if self._is_uniform else None
+
+    def get_extra_state(self) -> dict[str, Any]:
+        """``sigma`` and whether the edges are uniform, saved in ``state_dict``."""
+        return {"sigma": self.sigma, "uniform": self._is_uniform}
+
+    def set_extra_state(self, state: dict[str, Any]) -> None:
+        """Restores what :meth:`get_extra_state` saved (the cache is refreshed afterwards)."""
+        self.sigma = float(state["sigma"])
+        self._is_uniform = bool(state["uniform"])
 
     @property
     def sigma_ratio(self) -> float:
@@ -270,9 +299,22 @@ class TwoHotLoss(_CategoricalLoss):
         )
         self.nan_policy: NanPolicy = nan_policy
         self.validate_args = validate_args
-        spacing = float(atoms[-1] - atoms[0]) / (atoms.numel() - 1)
-        self._uniform = (float(atoms[0]), spacing) if support is None else None
+        self._is_uniform = support is None
         self._register(atoms, atoms.clone())
+        self._refresh()
+
+    def _refresh(self) -> None:
+        """Uniform spacing from ``support`` (atoms built from the range take the fast path)."""
+        lo, hi = float(self.support[0]), float(self.support[-1])
+        self._uniform = (lo, (hi - lo) / (self.num_bins - 1)) if self._is_uniform else None
+
+    def get_extra_state(self) -> dict[str, Any]:
+        """Whether the atoms are uniform, saved in ``state_dict``."""
+        return {"uniform": self._is_uniform}
+
+    def set_extra_state(self, state: dict[str, Any]) -> None:
+        """Restores what :meth:`get_extra_state` saved (the cache is refreshed afterwards)."""
+        self._is_uniform = bool(state["uniform"])
 
     def forward(
         self,

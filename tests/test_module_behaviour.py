@@ -306,3 +306,38 @@ def test_diagnostics_are_tensors() -> None:
     torch.testing.assert_close(ent, torch.full((3,), math.log(4)))
     peaked = F.categorical_entropy(torch.tensor([[100.0, 0.0, 0.0]]))
     assert peaked.item() == pytest.approx(0.0, abs=1e-6)
+
+
+@pytest.mark.parametrize("kind", ["range", "custom"])
+def test_load_state_dict_of_another_support_refreshes_the_cache(kind: str) -> None:
+    # Loading a loss built on another support (same K) must not keep the old window, sigma or
+    # uniform spacing: the loaded module must compute exactly what the saved one did.
+    if kind == "range":
+        saved = HLGaussLoss(0.0, 100.0, K, sigma=9.0)
+    else:
+        edges = torch.cat([torch.linspace(-5.0, 0.0, K), torch.tensor([7.0])])
+        saved = HLGaussLoss(support=edges, sigma=0.2)
+    fresh = HLGaussLoss(-5.0, 5.0, K)
+    fresh.load_state_dict(saved.state_dict())
+    assert fresh.sigma == saved.sigma and fresh._window == saved._window
+    assert fresh._uniform == saved._uniform
+    logits = torch.randn(6, K)
+    target = torch.tensor([-6.0, -1.0, 0.3, 3.0, 42.0, 150.0])
+    torch.testing.assert_close(fresh(logits, target), saved(logits, target), rtol=0, atol=0)
+    torch.testing.assert_close(
+        fresh.transform_to_probs(target), saved.transform_to_probs(target), rtol=0, atol=0
+    )
+    two_hot, other = TwoHotLoss(0.0, 100.0, K), TwoHotLoss(support=torch.linspace(-1.0, 1.0, K))
+    other.load_state_dict(two_hot.state_dict())
+    torch.testing.assert_close(other(logits, target), two_hot(logits, target), rtol=0, atol=0)
+
+
+def test_modules_pickle_whole() -> None:
+    # torch.save(module) pickles the load hook too: it must be a module-level function.
+    for loss in _losses():
+        buf = io.BytesIO()
+        torch.save(loss, buf)
+        buf.seek(0)
+        back = torch.load(buf, weights_only=False)
+        logits, target = torch.randn(4, K), _target_for(loss, (4,))
+        torch.testing.assert_close(back(logits, target), loss(logits, target), rtol=0, atol=0)
