@@ -4,7 +4,11 @@ Environment steps per second of ``model.learn`` for SB3's own ``DQN`` (Huber los
 head) and for ``HLGaussDQN`` with each loss, alternating candidates in shuffled order within
 each round, the same seed for every candidate, one thread. Reported: the median over rounds
 of the per-round ratio to SB3 ``DQN`` (higher is faster), main-thread CPU time beside wall
-time. CartPole-v1 uses rl-zoo3's hyper-parameters (128 gradient steps every 256 env steps);
+time. ``*_fused`` candidates pass ``optimizer_kwargs=dict(fused=True)`` (PyTorch's fused Adam
+kernel; the same update up to float rounding): Adam's per-parameter loops are a large part of a
+small network's update, and the categorical head has more parameters; the fused pair shows
+what that user-level switch buys each side, like for like. CartPole-v1 uses rl-zoo3's
+hyper-parameters (128 gradient steps every 256 env steps);
 MinAtar Breakout trains every 4 steps with batch 32. Timings on a shared machine are noisy:
 compare ratios from the same run only. Nothing here is a pass/fail test.
 
@@ -25,7 +29,7 @@ import torch
 from benchmarks._common import environment, quick_mode, write_outputs
 from hlgauss_torch.sb3.hyperparams import cartpole_dqn_kwargs, minatar_dqn_kwargs
 
-CANDIDATES = ("sb3_dqn", "hl_gauss", "two_hot", "c51", "mse")
+CANDIDATES = ("sb3_dqn", "hl_gauss", "two_hot", "c51", "mse", "sb3_dqn_fused", "hl_gauss_fused")
 ENVS: dict[str, dict[str, Any]] = {
     "CartPole-v1": dict(policy="MlpPolicy", **cartpole_dqn_kwargs()),
     "MinAtar/Breakout-v1": dict(
@@ -44,13 +48,25 @@ def build(candidate: str, env_id: str, seed: int) -> Any:
     maybe_register_minatar(env_id)
     cfg = dict(ENVS[env_id])
     policy = cfg.pop("policy")
-    if candidate == "sb3_dqn":
+    policy_kwargs = dict(cfg.pop("policy_kwargs", {}))
+    loss, fused = candidate.removesuffix("_fused"), candidate.endswith("_fused")
+    if fused:
+        policy_kwargs["optimizer_kwargs"] = dict(fused=True)
+    if loss == "sb3_dqn":
         if env_id.startswith("MinAtar"):  # SB3's NatureCNN cannot take 10x10 boolean images
-            cfg["policy_kwargs"] = dict(features_extractor_class=MinAtarCNN, net_arch=[])
-        return DQN(policy, env_id, seed=seed, **cfg)
+            policy_kwargs.update(features_extractor_class=MinAtarCNN, net_arch=[])
+        return DQN(policy, env_id, seed=seed, policy_kwargs=policy_kwargs, **cfg)
     v_min, v_max = SUPPORT[env_id]
     return HLGaussDQN(
-        policy, env_id, loss=candidate, v_min=v_min, v_max=v_max, num_bins=51, seed=seed, **cfg
+        policy,
+        env_id,
+        loss=loss,
+        v_min=v_min,
+        v_max=v_max,
+        num_bins=51,
+        seed=seed,
+        policy_kwargs=policy_kwargs,
+        **cfg,
     )
 
 
@@ -94,8 +110,10 @@ def main(argv: list[str] | None = None) -> None:
         "median of per-round ratios to SB3 `DQN` (wall; CPU time in parentheses). "
         "Higher is faster.",
         "",
-        "| env | SB3 DQN steps/s | " + " | ".join(CANDIDATES[1:]) + " |",
-        "|---|---:|" + "---:|" * (len(CANDIDATES) - 1),
+        "| env | SB3 DQN steps/s | "
+        + " | ".join(CANDIDATES[1:])
+        + " | hl_gauss_fused / sb3_dqn_fused |",
+        "|---|---:|" + "---:|" * len(CANDIDATES),
     ]
     summary: dict[str, Any] = {}
     for env_id in ENVS:
@@ -107,6 +125,14 @@ def main(argv: list[str] | None = None) -> None:
             cpu = statistics.median(base[r["round"]]["cpu_s"] / r["cpu_s"] for r in mine)
             summary.setdefault(env_id, {})[cand] = {"ratio_wall": wall, "ratio_cpu": cpu}
             cells.append(f"{wall:.2f} ({cpu:.2f})")
+        fused_base = {
+            r["round"]: r for r in rows if r["env"] == env_id and r["candidate"] == "sb3_dqn_fused"
+        }
+        mine = [r for r in rows if r["env"] == env_id and r["candidate"] == "hl_gauss_fused"]
+        wall = statistics.median(fused_base[r["round"]]["wall_s"] / r["wall_s"] for r in mine)
+        cpu = statistics.median(fused_base[r["round"]]["cpu_s"] / r["cpu_s"] for r in mine)
+        summary[env_id]["hl_gauss_fused_vs_sb3_dqn_fused"] = {"ratio_wall": wall, "ratio_cpu": cpu}
+        cells.append(f"{wall:.2f} ({cpu:.2f})")
         sps = statistics.median(r["steps_per_s"] for r in base.values())
         lines.append(f"| {env_id} | {sps:.0f} | " + " | ".join(cells) + " |")
     payload = {
