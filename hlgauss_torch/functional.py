@@ -136,6 +136,19 @@ def _prepare_target(
     return target, mask, weight
 
 
+def _flat_logits(logits: Tensor, num_bins: int, dtype: torch.dtype, mask: Tensor | None) -> Tensor:
+    """``(N, K)`` logits in ``dtype``, masked-out rows zeroed.
+
+    Selected with ``where``, so a NaN or inf logit there reaches neither the loss nor any
+    gradient.
+    """
+    flat = logits.reshape(-1, num_bins).to(dtype)
+    if mask is None:
+        return flat
+    zero = torch.zeros((), dtype=dtype, device=flat.device)
+    return torch.where(mask.reshape(-1, 1), flat, zero)
+
+
 def _weigh_and_mask(loss: Tensor, weight: Tensor | None, mask: Tensor | None) -> Tensor:
     """Per-element ``weight * loss``, exactly 0 where ``mask`` is False (``where``, not ``*``)."""
     if weight is not None:
@@ -520,10 +533,13 @@ def hl_gauss_loss(
         edges: ``(K + 1,)`` increasing bin edges.
         sigma: Gaussian standard deviation in value units (> 0).
         reduction: ``"mean"`` (default), ``"sum"`` or ``"none"`` (shape ``(*batch)``).
-        weight: Optional ``(*batch)`` per-element weights (e.g. importance weights).
-        mask: Optional ``(*batch)`` bool; ``False`` elements contribute exactly 0 (selected
-            with ``where``, so a NaN there cannot leak) and ``"mean"`` divides by the number of
-            ``True`` elements (0 if none).
+        weight: Optional ``(*batch)`` per-element weights (e.g. importance weights);
+            ``"mean"`` is then ``(weight * loss).mean()``, divided by the element count (not
+            by the weights' sum).
+        mask: Optional ``(*batch)`` bool; ``False`` elements contribute exactly 0 to the loss
+            and their logits get a zero gradient (selected with ``where``, so a NaN or inf in
+            their target, logits or weight cannot leak), and ``"mean"`` divides by the number
+            of ``True`` elements (0 if none).
         out_of_range: ``"clip"`` (default) or ``"truncate"``, see :func:`hl_gauss_probs`.
         nan_policy: ``"raise"`` (default): a NaN target raises ``ValueError`` (checked in eager
             mode only). ``"ignore"``: NaN targets are masked out.
@@ -554,7 +570,7 @@ def hl_gauss_loss(
     target, mask, weight = _prepare_target(target, batch, mask, weight, nan_policy, validate_args)
     dtype = _compute_dtype(logits.dtype)
     with _no_autocast(logits.device.type):
-        flat = logits.reshape(-1, num_bins).to(dtype)
+        flat = _flat_logits(logits, num_bins, dtype, mask)
         t = target.reshape(-1).to(dtype)
         if mask is not None:
             t = torch.where(mask.reshape(-1), t, torch.zeros((), dtype=dtype, device=t.device))
@@ -669,7 +685,7 @@ def two_hot_loss(
     dtype = _compute_dtype(logits.dtype)
     num_bins = locations.numel()
     with _no_autocast(logits.device.type):
-        flat = logits.reshape(-1, num_bins).to(dtype)
+        flat = _flat_logits(logits, num_bins, dtype, mask)
         t = target.reshape(-1).to(dtype)
         if mask is not None:
             t = torch.where(mask.reshape(-1), t, torch.zeros((), dtype=dtype, device=t.device))
@@ -801,7 +817,7 @@ def cross_entropy_with_probs(
     dtype = _compute_dtype(logits.dtype)
     num_bins = logits.shape[-1]
     with _no_autocast(logits.device.type):
-        flat = logits.reshape(-1, num_bins).to(dtype)
+        flat = _flat_logits(logits, num_bins, dtype, mask)
         p = target_probs.detach().reshape(-1, num_bins).to(dtype)
         if mask is not None:
             m = mask.reshape(-1, 1)

@@ -341,3 +341,39 @@ def test_modules_pickle_whole() -> None:
         back = torch.load(buf, weights_only=False)
         logits, target = torch.randn(4, K), _target_for(loss, (4,))
         torch.testing.assert_close(back(logits, target), loss(logits, target), rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("loss", _losses(), ids=lambda m: type(m).__name__)
+@pytest.mark.parametrize("reduction", ["mean", "sum", "none"])
+@pytest.mark.parametrize("rows", [6, 4000], ids=["dense", "window"])
+def test_nan_and_inf_logits_under_the_mask_do_not_leak(
+    loss: torch.nn.Module, reduction: str, rows: int
+) -> None:
+    loss = copy.deepcopy(loss)
+    loss.reduction = reduction
+    g = torch.Generator().manual_seed(3)
+    logits = torch.randn(rows, K, generator=g)
+    target = _target_for(loss, (rows,), seed=4)
+    mask = torch.ones(rows, dtype=torch.bool)
+    mask[1] = mask[3] = False
+    dirty = logits.clone()
+    dirty[1] = float("nan")
+    dirty[3, 0] = float("inf")
+    dirty.requires_grad_()
+    weight = torch.rand(rows, generator=g)
+    weight[1] = float("nan")
+    out = loss(dirty, target, weight=weight, mask=mask)
+    out.sum().backward()
+    assert dirty.grad is not None
+    assert torch.isfinite(out).all() and torch.isfinite(dirty.grad).all()
+    assert (dirty.grad[~mask] == 0).all()
+    # the unmasked rows get what they get without the masked ones
+    clean = logits[mask].clone().requires_grad_()
+    ref = loss(clean, target[mask], weight=weight[mask])
+    if reduction == "none":
+        torch.testing.assert_close(out[mask], ref)
+        assert (out[~mask] == 0).all()
+    else:
+        torch.testing.assert_close(out, ref)
+    ref.sum().backward()
+    torch.testing.assert_close(dirty.grad[mask], clean.grad)
