@@ -81,3 +81,22 @@ def test_bad_arguments() -> None:
         from stable_baselines3.sac.policies import SACPolicy
 
         HLGaussSAC(SACPolicy, "Pendulum-v1")
+
+
+def test_cnn_policy_learns_on_an_image_env() -> None:
+    # SB3's FakeImageEnv with continuous actions; 36x36 uint8 images take NatureCNN.
+    from stable_baselines3.common.envs import FakeImageEnv
+
+    env = FakeImageEnv(screen_height=36, screen_width=36, n_channels=1, discrete=False)
+    model = tiny_sac(env, policy="CnnPolicy", policy_kwargs=dict(net_arch=[16]))
+    assert type(model.critic.features_extractor).__name__ == "NatureCNN"
+    heads = [q_net[-1] for q_net in model.critic.q_networks]
+    assert all(h.out_features == 21 for h in heads)
+    before = [h.weight.detach().clone() for h in heads]
+    model.learn(80)
+    for head, weight in zip(heads, before):  # the categorical heads trained
+        assert not th.equal(head.weight, weight)
+    assert isinstance(model.critic, CategoricalContinuousCritic)
+    obs = env.observation_space.sample()
+    action, _ = model.predict(obs, deterministic=True)
+    assert env.action_space.contains(action)
