@@ -13,8 +13,8 @@ Hyper-parameters (the same for every loss): CartPole uses rl-zoo3's tuned DQN se
 MinAtar uses the paper's Appendix B values where they apply (Adam, batch 32, update every 4
 steps, 51 bins on [-10, 10] for MinAtar's small rewards, sigma / bin width 0.75, n-step 1,
 gamma 0.99) with a budget-scaled schedule (see ``MINATAR``). Budgets are far below the paper's
-(200M Atari frames): ``--quick`` runs a smoke test in about a minute; the full mode was sized
-to about an hour and a quarter on 2 cores. Two single-thread worker processes run in parallel.
+(200M Atari frames): ``--quick`` runs a smoke test in about a minute; the full mode took 3.2
+worker-hours (about 1.6 h on 2 cores). Two single-thread worker processes run in parallel.
 
 Run: ``python -m benchmarks.rl_compare [--quick] [--workers 2]``. Resumable: each finished
 (game, loss, seed) run is saved under ``results/rl_compare/raw`` and skipped next time.
