@@ -26,10 +26,11 @@ pytest.importorskip("matplotlib")
         ("nonstationarity", {"config", "environment", "summary", "runs"}),
         ("rl_compare", {"config", "environment", "summary", "runs"}),
         ("dqn_throughput", {"config", "environment", "summary", "runs"}),
+        ("target_range", {"config", "environment", "summary", "runs"}),
     ],
 )
 def test_quick_mode_writes_results(module: str, keys: set[str]) -> None:
-    if module in ("rl_compare", "dqn_throughput"):
+    if module in ("rl_compare", "dqn_throughput", "target_range"):
         pytest.importorskip("stable_baselines3")
         pytest.importorskip("minatar")
     env = {**os.environ, "HLGAUSS_QUICK": "1", "MPLBACKEND": "Agg"}
