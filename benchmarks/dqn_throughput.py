@@ -116,23 +116,23 @@ def main(argv: list[str] | None = None) -> None:
         "|---|---:|" + "---:|" * len(CANDIDATES),
     ]
     summary: dict[str, Any] = {}
+    # (candidate, baseline, summary key): every candidate against SB3's defaults, then the
+    # fused pair like for like
+    comparisons = [(c, "sb3_dqn", c) for c in CANDIDATES[1:]]
+    comparisons.append(("hl_gauss_fused", "sb3_dqn_fused", "hl_gauss_fused_vs_sb3_dqn_fused"))
     for env_id in ENVS:
-        base = {r["round"]: r for r in rows if r["env"] == env_id and r["candidate"] == "sb3_dqn"}
+        by_cand: dict[str, dict[int, dict[str, Any]]] = {}
+        for r in rows:
+            if r["env"] == env_id:
+                by_cand.setdefault(r["candidate"], {})[r["round"]] = r
         cells = []
-        for cand in CANDIDATES[1:]:
-            mine = [r for r in rows if r["env"] == env_id and r["candidate"] == cand]
-            wall = statistics.median(base[r["round"]]["wall_s"] / r["wall_s"] for r in mine)
-            cpu = statistics.median(base[r["round"]]["cpu_s"] / r["cpu_s"] for r in mine)
-            summary.setdefault(env_id, {})[cand] = {"ratio_wall": wall, "ratio_cpu": cpu}
+        for cand, baseline, key in comparisons:
+            mine, base = by_cand[cand], by_cand[baseline]
+            wall = statistics.median(base[k]["wall_s"] / r["wall_s"] for k, r in mine.items())
+            cpu = statistics.median(base[k]["cpu_s"] / r["cpu_s"] for k, r in mine.items())
+            summary.setdefault(env_id, {})[key] = {"ratio_wall": wall, "ratio_cpu": cpu}
             cells.append(f"{wall:.2f} ({cpu:.2f})")
-        fused_base = {
-            r["round"]: r for r in rows if r["env"] == env_id and r["candidate"] == "sb3_dqn_fused"
-        }
-        mine = [r for r in rows if r["env"] == env_id and r["candidate"] == "hl_gauss_fused"]
-        wall = statistics.median(fused_base[r["round"]]["wall_s"] / r["wall_s"] for r in mine)
-        cpu = statistics.median(fused_base[r["round"]]["cpu_s"] / r["cpu_s"] for r in mine)
-        summary[env_id]["hl_gauss_fused_vs_sb3_dqn_fused"] = {"ratio_wall": wall, "ratio_cpu": cpu}
-        cells.append(f"{wall:.2f} ({cpu:.2f})")
+        base = by_cand["sb3_dqn"]
         sps = statistics.median(r["steps_per_s"] for r in base.values())
         lines.append(f"| {env_id} | {sps:.0f} | " + " | ".join(cells) + " |")
     payload = {
