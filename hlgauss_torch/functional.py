@@ -26,6 +26,8 @@ from typing import Any, Literal
 import torch
 from torch import Tensor
 
+from . import native as _native
+
 __all__ = [
     "categorical_entropy",
     "categorical_projection",
@@ -294,12 +296,22 @@ class _Folded:
 
 
 def _dense_cross_entropy(flat: Tensor, p: Tensor, fold: _Folded, inplace: bool = True) -> Tensor:
-    """``CE`` with a dense ``(N, K)`` target through native autograd (log_softmax + dot)."""
-    logp = torch.log_softmax(flat, dim=-1)
+    """``CE`` with a dense ``(N, K)`` target: the native kernel, else log_softmax + dot."""
     nw = fold.scaled(p, inplace)
+    if _native.usable(flat):
+        return _native.cross_entropy(flat, None, nw, fold.per_row)
+    logp = torch.log_softmax(flat, dim=-1)
     if fold.per_row:
         return torch.linalg.vecdot(logp, nw)
     return torch.dot(logp.view(-1), nw.view(-1))
+
+
+def _window_cross_entropy(flat: Tensor, start: Tensor, p: Tensor, fold: _Folded) -> Tensor:
+    """``CE`` with a target given in a window of bins per row (``start (N,)``, ``p (N, k)``)."""
+    nw = fold.scaled(p)
+    if _native.usable(flat):
+        return _native.cross_entropy(flat, start, nw, fold.per_row)
+    return _WindowCrossEntropy.apply(flat.contiguous(), start, nw, fold.scale, fold.per_row)
 
 
 def _finish(
@@ -588,9 +600,7 @@ def hl_gauss_loss(
         if start is None:
             out = _dense_cross_entropy(flat, p, fold)
         else:
-            out = _WindowCrossEntropy.apply(
-                flat.contiguous(), start, fold.scaled(p), fold.scale, fold.per_row
-            )
+            out = _window_cross_entropy(flat, start, p, fold)
         return _finish(out, batch, fold, weight, mask)
 
 
@@ -700,14 +710,12 @@ def two_hot_loss(
             index, weights = _two_hot_sparse(t, locations)
             lower_idx = index[:, 0]
         fold = _Folded(flat.shape[0], reduction, weight, mask, dtype)
-        if flat.numel() <= DENSE_MAX_LOGITS:
+        if flat.numel() <= DENSE_MAX_LOGITS and not _native.usable(flat):
             index = torch.stack((lower_idx, lower_idx + 1), dim=-1)
             p = torch.zeros_like(flat).scatter_(1, index, weights)
             out = _dense_cross_entropy(flat, p, fold)
         else:
-            out = _WindowCrossEntropy.apply(
-                flat.contiguous(), lower_idx, fold.scaled(weights), fold.scale, fold.per_row
-            )
+            out = _window_cross_entropy(flat, lower_idx, weights, fold)
         return _finish(out, batch, fold, weight, mask)
 
 

@@ -2,10 +2,38 @@
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
 
 import pytest
 import torch
+
+from hlgauss_torch import native
+
+BACKENDS = ("native", "torch")
+
+
+@pytest.fixture(scope="module", params=BACKENDS)
+def loss_backend(request: pytest.FixtureRequest) -> str:
+    """Runs a module's tests once with the native kernels and once with pure PyTorch
+    (modules opt in with ``pytestmark = pytest.mark.usefixtures("loss_backend")``)."""
+    if request.param == "native" and not native.available():
+        if os.environ.get("HLGAUSS_REQUIRE_NATIVE") == "1":
+            pytest.fail(f"native kernels required but not loaded: {native.info()['reason']}")
+        pytest.skip(f"native kernels not loaded: {native.info()['reason']}")
+    return str(request.param)
+
+
+@pytest.fixture(autouse=True)
+def _apply_loss_backend(request: pytest.FixtureRequest) -> Iterator[None]:
+    """Every test starts with the native path on (the default), or with the backend of its
+    module's ``loss_backend`` parameter, and leaves the setting as it found it."""
+    backend = "native"
+    if "loss_backend" in request.fixturenames:
+        backend = request.getfixturevalue("loss_backend")
+    previous = native.set_enabled(backend == "native")
+    yield
+    native.set_enabled(previous)
 
 
 @pytest.fixture(autouse=True)

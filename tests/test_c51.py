@@ -14,6 +14,8 @@ from torch.overrides import TorchFunctionMode
 from hlgauss_torch import C51Loss, CategoricalProjection
 from hlgauss_torch import functional as F
 
+pytestmark = pytest.mark.usefixtures("loss_backend")  # native and pure-PyTorch paths
+
 AWKWARD = [(-64.7, 483.3, 115), (-1.0, 50.0, 255), (-10.0, 10.0, 51)]
 
 

@@ -12,6 +12,8 @@ from hlgauss_torch import HLGaussLoss, TwoHotLoss, functional
 from hlgauss_torch.support import transformed_edges
 from hlgauss_torch.transforms import SymlogTransform
 
+pytestmark = pytest.mark.usefixtures("loss_backend")  # native and pure-PyTorch paths
+
 PATHS = {"dense": 10**12, "window": 0}
 
 

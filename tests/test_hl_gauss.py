@@ -15,6 +15,8 @@ from hypothesis import strategies as st
 from hlgauss_torch import HLGaussLoss, padded_range
 from hlgauss_torch import functional as F
 
+pytestmark = pytest.mark.usefixtures("loss_backend")  # native and pure-PyTorch paths
+
 SUPPORTS = [(-10.0, 10.0, 51), (0.0, 100.0, 101), (-1.0, 1.0, 2), (0.0, 1.0, 3), (-3.0, 7.0, 600)]
 FAR = [6.0, 9.0, 1e4]
 

@@ -15,6 +15,8 @@ from _reference import cross_entropy_ref, hl_gauss_ref
 from hlgauss_torch import C51Loss, CategoricalHead, CategoricalProjection, HLGaussLoss, TwoHotLoss
 from hlgauss_torch import functional as F
 
+pytestmark = pytest.mark.usefixtures("loss_backend")  # native and pure-PyTorch paths
+
 K = 21
 
 

@@ -15,6 +15,8 @@ from hypothesis import strategies as st
 from hlgauss_torch import TwoHotLoss
 from hlgauss_torch import functional as F
 
+pytestmark = pytest.mark.usefixtures("loss_backend")  # native and pure-PyTorch paths
+
 SUPPORTS = [
     (-10.0, 10.0, 51),
     (0.0, 1.0, 2),

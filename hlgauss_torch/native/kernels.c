@@ -1,0 +1,352 @@
+/*
+ * Fused cross-entropy kernels for hlgauss-torch (CPU, float32 and float64).
+ *
+ * One row n of the loss is   CE_n = sum_j nw[n, j] * log_softmax(l_n)[s_n + j],
+ * where nw holds the (pre-scaled, negated) target probabilities of a window of k adjacent bins
+ * starting at s_n (k = K and s_n = 0 for a dense target). Its gradient is
+ *     dCE_n / dl_n[i] = nw[n, i - s_n] - W_n softmax(l_n)[i],   W_n = sum_j nw[n, j].
+ *
+ * The forward brings each row into cache once (max, sum of exponentials, the window) and stores
+ * two numbers per row (max m, log s of the shifted sum); the backward reads the row once more and writes the gradient.
+ * Nothing of size N x K is allocated besides the gradient. GNU C (vector extensions) with no
+ * dependency on torch: the Python side passes data pointers through ctypes, so one build works
+ * with any torch version.
+ *
+ * Built by hatch_build.py at install time, once per x86-64 level; hlgauss_torch/native loads
+ * the best build the CPU runs and falls back to pure PyTorch when there is none.
+ * Paper: Farebrother et al. 2024, "Stop Regressing", §3 (the cross-entropy of eq. 3.1).
+ */
+#include <math.h>
+#include <pthread.h>
+#include <stdint.h>
+#include <string.h>
+
+#define HLG_API __attribute__((visibility("default")))
+#define HLG_INLINE static inline __attribute__((always_inline))
+
+/* float32: GCC/Clang generic vectors as wide as the target's registers (16 lanes with AVX-512,
+ * 8 with AVX, 4 with SSE2 or NEON), so the loops vectorise the same way at any -O level and
+ * with no fast-math flags. The build compiles this file once per x86-64 level (hatch_build.py)
+ * and the loader picks the one the CPU supports. */
+#if defined(__AVX512F__)
+#define W 16
+#elif defined(__AVX__)
+#define W 8
+#else
+#define W 4
+#endif
+typedef float vf __attribute__((vector_size(4 * W)));
+typedef int32_t vi __attribute__((vector_size(4 * W)));
+
+HLG_INLINE vf vsplat(float x) { return (vf){0} + x; }
+HLG_INLINE vf vload(const float *p) {
+    vf v;
+    memcpy(&v, p, sizeof v); /* an unaligned vector load */
+    return v;
+}
+HLG_INLINE vf vsel(vi m, vf a, vf b) { /* m ? a : b, lanes of m all ones or all zeros */
+    return (vf)((m & (vi)a) | (~m & (vi)b));
+}
+HLG_INLINE vf vmax(vf a, vf b) { return vsel(b > a, b, a); }
+
+/* exp for x <= 0 (row-shifted logits): Cody-Waite reduction, a degree-6 polynomial (Cephes
+ * expf coefficients), about 1 ulp; exactly 0 below -87.3 (where float32 goes subnormal) and NaN
+ * in gives NaN out (NaN fails the comparison). Rounding to nearest by the 1.5 * 2^23 trick. */
+HLG_INLINE vf vexp(vf x) {
+    const vf lo = vsplat(-87.33654f);
+    const vi under = x < lo;
+    const vf xc = vsel(under, lo, x);
+    const vf magic = vsplat(12582912.0f);
+    const vf n = (xc * 1.44269504088896341f + magic) - magic;
+    vf r = xc - n * 0.693359375f;
+    r = r + n * 2.12194440e-4f;
+    vf p = 1.9875691500e-4f * r + 1.3981999507e-3f;
+    p = p * r + 8.3334519073e-3f;
+    p = p * r + 4.1665795894e-2f;
+    p = p * r + 1.6666665459e-1f;
+    p = p * r + 5.0000001201e-1f;
+    p = p * (r * r) + r + 1.0f;
+    const vi bits = (__builtin_convertvector(n, vi) + 127) << 23;
+    return vsel(under, vsplat(0.0f), p * (vf)bits);
+}
+
+/* horizontal sum and max as trees of half-width steps (a scalar loop over the lanes is one
+ * long dependency chain, which dominates short rows) */
+#if defined(__has_builtin)
+#if __has_builtin(__builtin_shufflevector)
+#define HLG_HAVE_SHUFFLE 1
+#endif
+#endif
+#ifdef HLG_HAVE_SHUFFLE
+typedef float vf4 __attribute__((vector_size(16)));
+typedef int32_t vi4 __attribute__((vector_size(16)));
+HLG_INLINE float hsum4(vf4 c) { return (c[0] + c[2]) + (c[1] + c[3]); }
+HLG_INLINE float hmax4(vf4 c) {
+    float x = c[2] > c[0] ? c[2] : c[0], y = c[3] > c[1] ? c[3] : c[1];
+    return y > x ? y : x;
+}
+#if W >= 8
+typedef float vf8 __attribute__((vector_size(32)));
+typedef int32_t vi8 __attribute__((vector_size(32)));
+HLG_INLINE vf4 lo4(vf8 a) { return __builtin_shufflevector(a, a, 0, 1, 2, 3); }
+HLG_INLINE vf4 hi4(vf8 a) { return __builtin_shufflevector(a, a, 4, 5, 6, 7); }
+HLG_INLINE float hsum8(vf8 a) { return hsum4(lo4(a) + hi4(a)); }
+HLG_INLINE float hmax8(vf8 a) {
+    vf4 c = lo4(a), d = hi4(a);
+    vi4 m = d > c;
+    return hmax4((vf4)((m & (vi4)d) | (~m & (vi4)c)));
+}
+#endif
+#if W == 16
+HLG_INLINE vf8 lo8(vf v) { return __builtin_shufflevector(v, v, 0, 1, 2, 3, 4, 5, 6, 7); }
+HLG_INLINE vf8 hi8(vf v) { return __builtin_shufflevector(v, v, 8, 9, 10, 11, 12, 13, 14, 15); }
+HLG_INLINE float hsum(vf v) { return hsum8(lo8(v) + hi8(v)); }
+HLG_INLINE float hmax(vf v) {
+    vf8 a = lo8(v), b = hi8(v);
+    vi8 m = b > a;
+    return hmax8((vf8)((m & (vi8)b) | (~m & (vi8)a)));
+}
+#elif W == 8
+HLG_INLINE float hsum(vf v) { return hsum8(v); }
+HLG_INLINE float hmax(vf v) { return hmax8(v); }
+#else
+HLG_INLINE float hsum(vf v) { return hsum4(v); }
+HLG_INLINE float hmax(vf v) { return hmax4(v); }
+#endif
+#else /* no shuffles (GCC < 12): pairwise over the lanes */
+HLG_INLINE float hsum(vf v) {
+    float a[W];
+    memcpy(a, &v, sizeof a);
+    for (int step = W / 2; step > 0; step /= 2)
+        for (int i = 0; i < step; ++i) a[i] += a[i + step];
+    return a[0];
+}
+HLG_INLINE float hmax(vf v) {
+    float a[W];
+    memcpy(a, &v, sizeof a);
+    for (int step = W / 2; step > 0; step /= 2)
+        for (int i = 0; i < step; ++i) a[i] = a[i + step] > a[i] ? a[i + step] : a[i];
+    return a[0];
+}
+#endif
+
+/* Rows of K >= W entries: full vectors, then one vector ending at the row's end that overlaps
+ * the last full one (max and the stored gradient are idempotent on the overlap; the sum masks
+ * it out). No partial loads or stores, so no store-forwarding stalls and no reads past a row. */
+HLG_INLINE vi tail_mask(int64_t r) { /* lanes W - r .. W - 1 (the new entries) */
+    vi iota;
+    for (int i = 0; i < W; ++i) iota[i] = i;
+    return iota >= (int32_t)(W - r);
+}
+
+/* Row statistics: returns log(sum_j exp(l_j - m)) and stores the row max m. Kept apart, as
+ * torch.log_softmax does: (l - m) - log s is exact to rounding where l - lse would lose the
+ * low bits of large logits. */
+HLG_INLINE float lse_row_f32(const float *l, int64_t K, float *max_out) {
+    if (K < W) {
+        float m = l[0];
+        for (int64_t j = 1; j < K; ++j) m = l[j] > m ? l[j] : m;
+        float s = 0;
+        for (int64_t j = 0; j < K; ++j) s += expf(l[j] - m);
+        *max_out = m;
+        return logf(s);
+    }
+    const int64_t full = K / W * W, r = K - full;
+    vf m = vload(l);
+    for (int64_t j = W; j < full; j += W) {
+        m = vmax(m, vload(l + j));
+    }
+    if (r) {
+        m = vmax(m, vload(l + K - W));
+    }
+    const float mx = hmax(m);
+    const vf M = vsplat(mx);
+    vf s = vsplat(0.0f);
+    for (int64_t j = 0; j < full; j += W) s += vexp(vload(l + j) - M);
+    if (r) s += vsel(tail_mask(r), vexp(vload(l + K - W) - M), vsplat(0.0f));
+    *max_out = mx;
+    return logf(hsum(s));
+}
+
+HLG_INLINE void grad_row_f32(const float *l, int64_t K, float m, float logs, float c, float *d) {
+    if (K < W) {
+        for (int64_t j = 0; j < K; ++j) d[j] = c * expf((l[j] - m) - logs);
+        return;
+    }
+    const vf M = vsplat(m), LS = vsplat(logs), C = vsplat(c);
+    const int64_t full = K / W * W;
+    for (int64_t j = 0; j < full; j += W) {
+        vf v = C * vexp((vload(l + j) - M) - LS);
+        memcpy(d + j, &v, sizeof v);
+    }
+    if (K > full) {
+        vf v = C * vexp((vload(l + K - W) - M) - LS);
+        memcpy(d + K - W, &v, sizeof v);
+    }
+}
+
+/* float64 (gradcheck, float64 losses): scalar libm, exact to the last bit that matters. */
+HLG_INLINE double lse_row_f64(const double *l, int64_t K, double *max_out) {
+    /* NaN fails every comparison and exp(NaN - m) makes the sum NaN; an inf max gives
+     * inf - inf = NaN the same way, as torch.log_softmax does. */
+    double m = l[0];
+    for (int64_t j = 1; j < K; ++j) m = l[j] > m ? l[j] : m;
+    double s = 0;
+    for (int64_t j = 0; j < K; ++j) s += exp(l[j] - m);
+    *max_out = m;
+    return log(s);
+}
+
+HLG_INLINE void grad_row_f64(const double *l, int64_t K, double m, double logs, double c,
+                             double *d) {
+    for (int64_t j = 0; j < K; ++j) d[j] = c * exp((l[j] - m) - logs);
+}
+
+/* ------------------------------------------------------------------------------------------ */
+/* row kernels, one copy per dtype                                                            */
+/* ------------------------------------------------------------------------------------------ */
+
+/* sum_j w_j ((l_j - m) - logs) over a window, in four independent accumulators (a single chain of k
+ * dependent adds costs more than the rest of a short row) */
+#define HLG_WINDOW_DOT(T, SUF)                                                                 \
+    HLG_INLINE T window_dot_##SUF(const T *w, const T *l, int64_t k, T m, T logs) {        \
+        T a0 = 0, a1 = 0, a2 = 0, a3 = 0;                                                      \
+        int64_t j = 0;                                                                         \
+        for (; j + 4 <= k; j += 4) {                                                           \
+            a0 += w[j] * ((l[j] - m) - logs);                                                  \
+            a1 += w[j + 1] * ((l[j + 1] - m) - logs);                                          \
+            a2 += w[j + 2] * ((l[j + 2] - m) - logs);                                          \
+            a3 += w[j + 3] * ((l[j + 3] - m) - logs);                                          \
+        }                                                                                      \
+        for (; j < k; ++j) a0 += w[j] * ((l[j] - m) - logs);                                   \
+        return (a0 + a1) + (a2 + a3);                                                          \
+    }
+HLG_WINDOW_DOT(float, f32)
+HLG_WINDOW_DOT(double, f64)
+
+#define HLG_ROW_KERNELS(T, SUF)                                                      \
+    typedef struct {                                                                           \
+        const T *logits;                                                                       \
+        int64_t K;                                                                             \
+        const int64_t *start;                                                                  \
+        const T *nw;                                                                           \
+        int64_t k;                                                                             \
+        T *stats; /* (n, 2): row max, log of the shifted sum */                              \
+        T *rows;                                                                               \
+        const T *g;                                                                            \
+        int64_t g_per_row;                                                                     \
+        T *grad;                                                                               \
+        int64_t r0, r1;                                                                        \
+        double total;                                                                          \
+    } job_##SUF;                                                                               \
+                                                                                               \
+    static void *fwd_job_##SUF(void *arg) {                                                    \
+        job_##SUF *a = (job_##SUF *)arg;                                                       \
+        const int64_t K = a->K, k = a->k;                                                      \
+        double total = 0.0;                                                                    \
+        for (int64_t n = a->r0; n < a->r1; ++n) {                                              \
+            const T *l = a->logits + n * K;                                                    \
+            const T *w = a->nw + n * k;                                                        \
+            const T *lw = l + (a->start ? a->start[n] : 0);                                    \
+            T m;                                                                               \
+            const T logs = lse_row_##SUF(l, K, &m);                                            \
+            const T v = window_dot_##SUF(w, lw, k, m, logs);                                   \
+            a->stats[2 * n] = m;                                                               \
+            a->stats[2 * n + 1] = logs;                                                        \
+            if (a->rows) a->rows[n] = v;                                                       \
+            total += (double)v;                                                                \
+        }                                                                                      \
+        a->total = total;                                                                      \
+        return NULL;                                                                           \
+    }                                                                                          \
+                                                                                               \
+    static void *bwd_job_##SUF(void *arg) {                                                    \
+        job_##SUF *a = (job_##SUF *)arg;                                                       \
+        const int64_t K = a->K, k = a->k;                                                      \
+        for (int64_t n = a->r0; n < a->r1; ++n) {                                              \
+            const T *l = a->logits + n * K;                                                    \
+            const T *w = a->nw + n * k;                                                        \
+            T *d = a->grad + n * K;                                                            \
+            const T g = a->g_per_row ? a->g[n] : a->g[0];                                      \
+            T wsum = 0;                                                                        \
+            for (int64_t j = 0; j < k; ++j) wsum += w[j];                                      \
+            const T c = -g * wsum;                                                             \
+            grad_row_##SUF(l, K, a->stats[2 * n], a->stats[2 * n + 1], c, d);                  \
+            T *dw = d + (a->start ? a->start[n] : 0);                                          \
+            for (int64_t j = 0; j < k; ++j) dw[j] += g * w[j];                                 \
+        }                                                                                      \
+        return NULL;                                                                           \
+    }                                                                                          \
+                                                                                               \
+    static double run_##SUF(void *(*fn)(void *), job_##SUF *base, int64_t n, int nthreads) {   \
+        if (nthreads > 64) nthreads = 64;                                                      \
+        if (nthreads <= 1 || n < 2 * nthreads) {                                               \
+            base->r0 = 0;                                                                      \
+            base->r1 = n;                                                                      \
+            fn(base);                                                                          \
+            return base->total;                                                                \
+        }                                                                                      \
+        job_##SUF jobs[64];                                                                    \
+        pthread_t tid[64];                                                                     \
+        int started[64];                                                                       \
+        for (int t = 0; t < nthreads; ++t) {                                                   \
+            jobs[t] = *base;                                                                   \
+            jobs[t].r0 = n * t / nthreads;                                                     \
+            jobs[t].r1 = n * (t + 1) / nthreads;                                               \
+            jobs[t].total = 0.0;                                                               \
+            started[t] = t > 0 && pthread_create(&tid[t], NULL, fn, &jobs[t]) == 0;            \
+        }                                                                                      \
+        fn(&jobs[0]);                                                                          \
+        double total = jobs[0].total;                                                          \
+        for (int t = 1; t < nthreads; ++t) {                                                   \
+            if (started[t])                                                                    \
+                pthread_join(tid[t], NULL);                                                    \
+            else                                                                               \
+                fn(&jobs[t]); /* thread creation failed: do its rows here */                   \
+            total += jobs[t].total;                                                            \
+        }                                                                                      \
+        return total;                                                                          \
+    }                                                                                          \
+                                                                                               \
+    HLG_API double hlg_ce_forward_##SUF(const T *logits, int64_t n, int64_t K,                 \
+                                        const int64_t *start, const T *nw, int64_t k, T *stats,\
+                                        T *rows, int nthreads) {                               \
+        job_##SUF a = {logits, K, start, nw, k, stats, rows, NULL, 0, NULL, 0, n, 0.0};        \
+        return run_##SUF(fwd_job_##SUF, &a, n, nthreads);                                      \
+    }                                                                                          \
+                                                                                               \
+    HLG_API void hlg_ce_backward_##SUF(const T *logits, int64_t n, int64_t K,                  \
+                                       const int64_t *start, const T *nw, int64_t k,           \
+                                       const T *stats, const T *g, int64_t g_per_row, T *grad, \
+                                       int nthreads) {                                         \
+        job_##SUF a = {logits, K, start, nw, k, (T *)stats, NULL, g, g_per_row, grad, 0, n, 0.0}; \
+        run_##SUF(bwd_job_##SUF, &a, n, nthreads);                                             \
+    }
+
+HLG_ROW_KERNELS(float, f32)
+HLG_ROW_KERNELS(double, f64)
+
+/* ABI version: bump when a signature changes; the loader refuses a mismatch. */
+HLG_API int hlg_abi_version(void) { return 2; }
+
+/* Vector width this build was compiled for (4, 8 or 16 float lanes). */
+HLG_API int hlg_lanes(void) { return W; }
+
+/* Highest x86-64 micro-architecture level the running CPU (and OS) supports: 4 (AVX-512),
+ * 3 (AVX2 + FMA), 1 (baseline); 0 on other architectures. The loader asks the baseline build
+ * and then loads the best build that exists. */
+HLG_API int hlg_cpu_level(void) {
+#if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
+    __builtin_cpu_init();
+    if (__builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512bw") &&
+        __builtin_cpu_supports("avx512cd") && __builtin_cpu_supports("avx512dq") &&
+        __builtin_cpu_supports("avx512vl"))
+        return 4;
+    if (__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma") &&
+        __builtin_cpu_supports("bmi2"))
+        return 3;
+    return 1;
+#else
+    return 0;
+#endif
+}

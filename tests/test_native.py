@@ -1,0 +1,262 @@
+"""The native CPU kernels (issue 4): the fused cross-entropy against a float64 reference, its
+gradient (gradcheck), edge cases of the logits, threading, and how the path is chosen.
+
+The loss-level tests (test_hl_gauss, test_two_hot, test_c51, test_fast_paths,
+test_module_behaviour) run once per backend; this module tests the kernel itself.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from hlgauss_torch import HLGaussLoss, TwoHotLoss, native
+from hlgauss_torch import functional as F
+
+pytestmark = pytest.mark.skipif(
+    not native.available() and os.environ.get("HLGAUSS_REQUIRE_NATIVE") != "1",
+    reason=f"native kernels not loaded: {native.info()['reason']}",
+)
+
+
+def _ref(
+    logits: torch.Tensor, start: torch.Tensor | None, nw: torch.Tensor, per_row: bool
+) -> torch.Tensor:
+    """``sum_j nw_j log_softmax(l)_{start + j}`` in float64 through PyTorch autograd."""
+    n, k = nw.shape
+    logp = torch.log_softmax(logits.double(), -1)
+    s = torch.zeros(n, dtype=torch.long) if start is None else start
+    win = logp.gather(1, s.unsqueeze(-1) + torch.arange(k))
+    rows = (win * nw.double()).sum(-1)
+    return rows if per_row else rows.sum()
+
+
+def _inputs(
+    n: int, num_bins: int, k: int, dtype: torch.dtype, seed: int, scale: float = 3.0
+) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    logits = (scale * torch.randn(n, num_bins, generator=g)).to(dtype)
+    start = None if k == num_bins else torch.randint(0, num_bins - k + 1, (n,), generator=g)
+    p = torch.rand(n, k, generator=g, dtype=torch.float64)
+    nw = -(p / p.sum(-1, keepdim=True)).to(dtype)
+    return logits, start, nw
+
+
+def test_loaded_when_required() -> None:
+    # CI sets HLGAUSS_REQUIRE_NATIVE=1, so a build that silently fell back fails here.
+    info = native.info()
+    assert info["available"], info["reason"]
+    assert info["lanes"] in (4, 8, 16)
+    assert info["library"].endswith(".so")
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    n=st.integers(1, 40),
+    num_bins=st.sampled_from([2, 3, 7, 15, 16, 17, 31, 32, 33, 51, 64, 101, 128, 257]),
+    window=st.integers(1, 24),
+    dtype=st.sampled_from([torch.float32, torch.float64]),
+    per_row=st.booleans(),
+    scale=st.sampled_from([0.0, 1.0, 30.0, 1e3]),
+    seed=st.integers(0, 2**16),
+)
+def test_matches_float64_reference(
+    n: int,
+    num_bins: int,
+    window: int,
+    dtype: torch.dtype,
+    per_row: bool,
+    scale: float,
+    seed: int,
+) -> None:
+    k = min(window, num_bins)
+    logits, start, nw = _inputs(n, num_bins, k, dtype, seed, scale)
+    x = logits.clone().requires_grad_()
+    out = native.cross_entropy(x, start, nw, per_row)
+    assert out.dtype == dtype
+    assert out.shape == ((n,) if per_row else ())
+    gout = torch.randn(out.shape, dtype=dtype)
+    (grad,) = torch.autograd.grad(out, x, gout)
+    x64 = logits.double().requires_grad_()
+    ref = _ref(x64, start, nw, per_row)
+    (ref_grad,) = torch.autograd.grad(ref, x64, gout.double())
+    # float32: ~1e-6 relative in the log-probabilities, whose size grows with the logits' scale
+    tol = 1e-12 if dtype == torch.float64 else 4e-6
+    atol = tol * (1.0 + scale) * (n if not per_row else 1)
+    torch.testing.assert_close(out.double(), ref, rtol=tol, atol=atol)
+    torch.testing.assert_close(grad.double(), ref_grad, rtol=tol, atol=tol * (1.0 + scale))
+
+
+@pytest.mark.parametrize("per_row", [False, True])
+@pytest.mark.parametrize(("num_bins", "k"), [(7, 7), (21, 5), (40, 40), (33, 2)])
+def test_gradcheck(num_bins: int, k: int, per_row: bool) -> None:
+    logits, start, nw = _inputs(6, num_bins, k, torch.float64, seed=num_bins + k)
+    x = logits.requires_grad_()
+    assert torch.autograd.gradcheck(lambda t: native.cross_entropy(t, start, nw, per_row), (x,))
+
+
+def test_float32_exp_is_accurate_over_the_whole_range() -> None:
+    # The float32 kernel's own exp: softmax of rows spanning [-87, 0] after the shift, and of
+    # rows whose entries differ by less than one ulp of their size.
+    logits = torch.stack(
+        [torch.linspace(-87.0, 0.0, 101), torch.full((101,), 1e4) + torch.arange(101) * 1e-3]
+    )
+    nw = -torch.full((2, 101), 1.0 / 101)
+    x = logits.clone().requires_grad_()
+    out = native.cross_entropy(x, None, nw, True)
+    (grad,) = torch.autograd.grad(out.sum(), x)
+    x64 = logits.double().requires_grad_()
+    ref = _ref(x64, None, nw, True)
+    (ref_grad,) = torch.autograd.grad(ref.sum(), x64)
+    torch.testing.assert_close(out.double(), ref, rtol=2e-7, atol=1e-5)
+    torch.testing.assert_close(grad.double(), ref_grad, rtol=0, atol=2e-7)
+
+
+def test_extreme_logits_behave_like_log_softmax() -> None:
+    inf, nan = float("inf"), float("nan")
+    logits = torch.tensor(
+        [
+            [0.0, -inf, 1.0, 2.0],  # -inf outside the window: finite loss, zero gradient there
+            [nan, 0.0, 0.0, 0.0],  # NaN anywhere: NaN, as torch.log_softmax gives
+            [0.0, 0.0, inf, 0.0],  # +inf: NaN, as torch.log_softmax gives
+            [-inf, -inf, -inf, -inf],  # nothing finite: NaN
+            [1e30, -1e30, 0.0, 5.0],  # huge finite values stay finite
+        ]
+    )
+    start = torch.tensor([2, 0, 0, 0, 0])
+    nw = torch.full((5, 2), -0.5)
+    x = logits.clone().requires_grad_()
+    out = native.cross_entropy(x, start, nw, True)
+    (grad,) = torch.autograd.grad(out.sum(), x)
+    ref = _ref(logits, start, nw, True)
+    torch.testing.assert_close(out.double(), ref, equal_nan=True)
+    assert torch.isfinite(out[[0, 4]]).all()
+    assert grad[0, 1] == 0.0
+    assert torch.isfinite(grad[[0, 4]]).all()
+    assert torch.isnan(out[1:4]).all()
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_threads_give_the_same_result(dtype: torch.dtype) -> None:
+    n = native.PARALLEL_MIN_LOGITS // 50 + 7  # above the threshold with K = 51
+    logits, start, nw = _inputs(n, 51, 11, dtype, seed=3)
+    threads = torch.get_num_threads()
+    results = []
+    try:
+        for t in (1, 3):
+            torch.set_num_threads(t)
+            x = logits.clone().requires_grad_()
+            out = native.cross_entropy(x, start, nw, False)
+            (grad,) = torch.autograd.grad(out, x)
+            results.append((out, grad))
+    finally:
+        torch.set_num_threads(threads)
+    (o1, g1), (o3, g3) = results
+    torch.testing.assert_close(o1, o3, rtol=1e-6, atol=0)  # the total is summed in float64
+    assert torch.equal(g1, g3)  # rows are independent: bit-identical
+
+
+def test_retained_graph_and_non_contiguous_inputs() -> None:
+    base = torch.randn(51, 30, requires_grad=True)
+    logits = base.t()  # (30, 51), not contiguous
+    loss = HLGaussLoss(-5.0, 5.0, 51)
+    y = 4 * torch.randn(30)
+    out = loss(logits, y)
+    grads = [torch.autograd.grad(out, base, retain_graph=True)[0] for _ in range(2)]
+    assert torch.equal(grads[0], grads[1])
+    previous = native.set_enabled(False)
+    try:
+        ref = loss(logits, y)
+        (ref_grad,) = torch.autograd.grad(ref, base)
+    finally:
+        native.set_enabled(previous)
+    torch.testing.assert_close(out, ref)
+    torch.testing.assert_close(grads[0], ref_grad)
+
+
+@pytest.mark.parametrize(
+    "make", [lambda: HLGaussLoss(-10.0, 10.0, 51), lambda: TwoHotLoss(-10.0, 10.0, 51)]
+)
+@pytest.mark.parametrize("shape", [(32, 51), (300, 7, 51)])
+@pytest.mark.parametrize("reduction", ["mean", "sum", "none"])
+def test_losses_agree_across_backends(make, shape: tuple[int, ...], reduction: str) -> None:  # type: ignore[no-untyped-def]
+    loss = make()
+    loss.reduction = reduction
+    g = torch.Generator().manual_seed(0)
+    logits = torch.randn(shape, generator=g)
+    y = 12 * torch.randn(shape[:-1], generator=g)  # some outside the support
+    weight = torch.rand(shape[:-1], generator=g)
+    mask = torch.rand(shape[:-1], generator=g) > 0.2
+    results = []
+    for enabled in (True, False):
+        previous = native.set_enabled(enabled)
+        try:
+            x = logits.clone().requires_grad_()
+            out = loss(x, y, weight=weight, mask=mask)
+            (grad,) = torch.autograd.grad(out.sum(), x)
+            results.append((out, grad))
+        finally:
+            native.set_enabled(previous)
+    (o_n, g_n), (o_t, g_t) = results
+    torch.testing.assert_close(o_n, o_t, rtol=2e-6, atol=2e-6)
+    torch.testing.assert_close(g_n, g_t, rtol=2e-6, atol=1e-7)
+
+
+def test_dispatch_rules() -> None:
+    x = torch.zeros(4, 5)
+    assert native.usable(x)
+    assert native.usable(x.double())
+    assert not native.usable(x.half())  # losses upcast first; the kernel takes float32/64
+    assert not native.usable(x.to(torch.bfloat16))
+    previous = native.set_enabled(False)
+    try:
+        assert not native.usable(x)
+        assert native.info()["enabled"] is False
+    finally:
+        native.set_enabled(previous)
+
+    seen = []
+
+    def f(t: torch.Tensor) -> torch.Tensor:
+        seen.append(native.usable(t))
+        return t.sum()
+
+    torch.func.vmap(f)(torch.zeros(3, 4))
+    assert seen == [False]  # under torch.func transforms the pure-PyTorch path is used
+
+
+def test_environment_variable_disables_loading() -> None:
+    code = "from hlgauss_torch import native; i = native.info(); print(i['available'], i['reason'])"
+    env = dict(os.environ, HLGAUSS_NATIVE="0")
+    out = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True
+    )
+    assert out.stdout.strip() == "False disabled by HLGAUSS_NATIVE=0"
+
+
+def test_functional_losses_use_it() -> None:
+    calls = []
+    original = native.cross_entropy
+
+    def spy(*args: object, **kwargs: object) -> torch.Tensor:
+        calls.append(args[1] is None)
+        return original(*args, **kwargs)  # type: ignore[arg-type]
+
+    edges = torch.linspace(-1.0, 1.0, 12)
+    logits = torch.zeros(4, 11)
+    y = torch.zeros(4)
+    native_cross_entropy = native.cross_entropy
+    try:
+        native.cross_entropy = spy  # type: ignore[assignment]
+        F.hl_gauss_loss(logits, y, edges, sigma=0.1)  # small: dense target
+        F.two_hot_loss(logits, y, edges[1:])  # the two-entry window, even when small
+        F.cross_entropy_with_probs(logits, torch.full((4, 11), 1 / 11))
+    finally:
+        native.cross_entropy = native_cross_entropy  # type: ignore[assignment]
+    assert calls == [True, False, True]
