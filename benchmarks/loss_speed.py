@@ -11,7 +11,8 @@ Method (no timing is ever a pass/fail test):
 * **Accuracy gate first.** Before any timing, every candidate's loss and gradient on the exact
   inputs that are timed are compared with a float64 reference; a candidate that fails is not
   timed and the failure is recorded (``accuracy.passed`` is False). Our losses and the
-  prototypes are also run on extreme targets (support ends, beyond them, +-1e30, +-inf).
+  pure-PyTorch path (``ours_torch``, native kernels off) are also run on extreme targets
+  (support ends, beyond them, +-1e30, +-inf).
 * **Interleaved rounds.** For every shape and thread count, all candidates run in one process:
   warm-up, then a per-candidate repetition count calibrated to ``--block-ms``, then ``--rounds``
   rounds, each running every candidate's block once in a freshly shuffled order. A ratio is the
@@ -57,8 +58,7 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 import hlgauss_torch  # noqa: E402
-from benchmarks import _prototypes as P  # noqa: E402
-from hlgauss_torch import HLGaussLoss, TwoHotLoss  # noqa: E402
+from hlgauss_torch import HLGaussLoss, TwoHotLoss, native  # noqa: E402
 from hlgauss_torch import functional as HF  # noqa: E402
 
 try:  # the comparison library (a dev dependency)
@@ -205,6 +205,25 @@ def make_inputs(shape: tuple[int, ...], device: torch.device, seed: int) -> dict
     return {"logits": logits, "target": target}
 
 
+class TorchPath(nn.Module):
+    """One of our losses with the native kernels switched off: the pure-PyTorch path.
+
+    The path is chosen in the forward (its autograd graph then fixes the backward), so
+    switching around the forward is enough.
+    """
+
+    def __init__(self, loss: nn.Module) -> None:
+        super().__init__()
+        self.loss = loss
+
+    def forward(self, logits: Tensor, target: Tensor) -> Tensor:
+        previous = native.set_enabled(False)
+        try:
+            return self.loss(logits, target)
+        finally:
+            native.set_enabled(previous)
+
+
 def hl_candidates(shape: tuple[int, ...], device: torch.device) -> dict[str, nn.Module]:
     k = shape[-1]
     s = sigma_for(k)
@@ -215,14 +234,7 @@ def hl_candidates(shape: tuple[int, ...], device: torch.device) -> dict[str, nn.
         )
     c["ours"] = HLGaussLoss(LO, HI, k, sigma=s)
     c["ours_novalidate"] = HLGaussLoss(LO, HI, k, sigma=s, validate_args=False)
-    c["proto_dense"] = P.HLGaussDenseProto(LO, HI, k, sigma=s)
-    c["proto_dense_native"] = P.HLGaussDenseNativeProto(LO, HI, k, sigma=s)
-    c["proto_window"] = P.HLGaussWindowProto(LO, HI, k, sigma=s)
-    c["proto_window_gather"] = P.HLGaussWindowGatherProto(LO, HI, k, sigma=s)
-    c["proto_window_lean"] = P.HLGaussWindowLeanProto(LO, HI, k, sigma=s)
-    c["proto_window_copy"] = P.HLGaussWindowCopyProto(LO, HI, k, sigma=s)
-    c["proto_auto"] = P.HLGaussAuto(LO, HI, k, sigma=s)
-    c["proto_auto_novalidate"] = P.HLGaussAuto(LO, HI, k, sigma=s, validate_args=False)
+    c["ours_torch"] = TorchPath(HLGaussLoss(LO, HI, k, sigma=s))
     return {n: m.to(device) for n, m in c.items()}
 
 
@@ -233,7 +245,7 @@ def two_hot_candidates(shape: tuple[int, ...], device: torch.device) -> dict[str
         "scatter_ce": lambda x, y: two_hot_scatter_ce(x, y, atoms),
         "ours": TwoHotLoss(LO, HI, k).to(device),
         "ours_novalidate": TwoHotLoss(LO, HI, k, validate_args=False).to(device),
-        "proto_two_hot": P.TwoHotProto(LO, HI, k).to(device),
+        "ours_torch": TorchPath(TwoHotLoss(LO, HI, k)).to(device),
     }
 
 
@@ -516,12 +528,12 @@ def gate_family(
         )
         if not ok:
             failed.add(n)
-    # robustness on extreme targets: gating for ours and prototypes, informative for the rest
+    # robustness on extreme targets: gating for ours (both paths), informative for the rest
     ty = extreme_targets(shape, device, seed)
     l64, g64 = ref_fn(inputs["logits"], ty)
     gscale = float(g64.abs().max())
     for n, fn in cands.items():
-        gating = n.startswith(("ours", "proto"))
+        gating = n.startswith("ours")
         try:
             loss, grad = loss_and_grad(fn, inputs["logits"], ty)
             le = abs(float(loss) - float(l64)) / max(1.0, abs(float(l64)))
@@ -684,17 +696,7 @@ def _fmt_ratio(c: dict[str, Any] | None, ref: str) -> str:
 
 def write_reports(res: dict[str, Any], out_dir: Path) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
-    res["goals"] = {
-        c: evaluate_goals(res, c)
-        for c in (
-            "ours",
-            "proto_auto",
-            "proto_window",
-            "proto_dense",
-            "ours_novalidate",
-            "proto_auto_novalidate",
-        )
-    }
+    res["goals"] = {c: evaluate_goals(res, c) for c in ("ours", "ours_novalidate", "ours_torch")}
     tmp = out_dir / "loss_speed.json.tmp"
     tmp.write_text(json.dumps(res, indent=1, default=float))
     tmp.replace(out_dir / "loss_speed.json")
@@ -946,8 +948,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:  # noqa: C901 - linea
             "machine": machine_info(device),
             "argv": sys.argv[1:],
             "shapes": {label: list(s) for label, s in shapes},
-            "window_bins": {label: P.HLGaussWindowProto(LO, HI, s[-1]).k for label, s in shapes},
-            "dense_max_logits": P.DENSE_MAX_LOGITS,
+            "window_bins": {
+                label: HF._window_size(sigma_for(s[-1]), (HI - LO) / s[-1], s[-1])
+                for label, s in shapes
+            },
+            "dense_max_logits": HF.DENSE_MAX_LOGITS,
+            "native": native.info(),
             "notes": "ratio = median over rounds of t(candidate)/t(reference) in the same round; "
             "wall = perf_counter, cpu = thread_time of the main thread",
         },

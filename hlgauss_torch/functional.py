@@ -97,14 +97,17 @@ def _check_bins(x: Tensor, num_bins: int, name: str = "logits") -> None:
         )
 
 
+def _nan_error(n: int, name: str = "target") -> ValueError:
+    return ValueError(
+        f"{name} contains {n} NaN value(s). Fix the source of the NaN, pass "
+        f"nan_policy='ignore' to leave those elements out of the loss, or "
+        f"validate_args=False to skip this check"
+    )
+
+
 def _check_no_nan(target: Tensor, name: str = "target") -> None:
     if _eager() and bool(torch.isnan(target).any()):
-        n = int(torch.isnan(target).sum())
-        raise ValueError(
-            f"{name} contains {n} NaN value(s). Fix the source of the NaN, pass "
-            f"nan_policy='ignore' to leave those elements out of the loss, or "
-            f"validate_args=False to skip this check"
-        )
+        raise _nan_error(int(torch.isnan(target).sum()), name)
 
 
 def _prepare_mask(
@@ -171,6 +174,10 @@ def _weigh_and_mask(loss: Tensor, weight: Tensor | None, mask: Tensor | None) ->
 #: native ``log_softmax`` autograd take the fewest ops. Above it the window path wins on memory
 #: traffic. Measured in ``benchmarks/loss_speed.py``; it changes speed only, never results.
 DENSE_MAX_LOGITS = 64 * 1024
+#: With the native kernels (:mod:`hlgauss_torch.native`) loaded, their fused autograd function
+#: takes over from this many logits; below it PyTorch's own ``log_softmax`` autograd costs less
+#: than any custom autograd function. Measured like ``DENSE_MAX_LOGITS``.
+NATIVE_MIN_LOGITS = 8 * 1024
 _SCATTER_CHUNK_FRACTION = 16  # the backward's int64 window index stays <= 1/8 of the logits
 
 
@@ -296,12 +303,21 @@ class _Folded:
 
 
 def _dense_cross_entropy(flat: Tensor, p: Tensor, fold: _Folded, inplace: bool = True) -> Tensor:
-    """``CE`` with a dense ``(N, K)`` target: the native kernel, else log_softmax + dot."""
+    """``CE`` with a dense ``(N, K)`` target.
+
+    The native kernel for large batches, else log_softmax + dot: the fewest autograd nodes,
+    which is what small batches pay for.
+    """
     nw = fold.scaled(p, inplace)
-    if _native.usable(flat):
+    if flat.numel() >= NATIVE_MIN_LOGITS and _native.usable(flat):
         return _native.cross_entropy(flat, None, nw, fold.per_row)
+    return _logp_dot(flat, nw, fold.per_row)
+
+
+def _logp_dot(flat: Tensor, nw: Tensor, per_row: bool) -> Tensor:
+    """``sum nw * log_softmax(flat)`` (per row, or in total) through PyTorch's autograd."""
     logp = torch.log_softmax(flat, dim=-1)
-    if fold.per_row:
+    if per_row:
         return torch.linalg.vecdot(logp, nw)
     return torch.dot(logp.view(-1), nw.view(-1))
 
@@ -309,7 +325,7 @@ def _dense_cross_entropy(flat: Tensor, p: Tensor, fold: _Folded, inplace: bool =
 def _window_cross_entropy(flat: Tensor, start: Tensor, p: Tensor, fold: _Folded) -> Tensor:
     """``CE`` with a target given in a window of bins per row (``start (N,)``, ``p (N, k)``)."""
     nw = fold.scaled(p)
-    if _native.usable(flat):
+    if flat.numel() >= NATIVE_MIN_LOGITS and _native.usable(flat):
         return _native.cross_entropy(flat, start, nw, fold.per_row)
     return _WindowCrossEntropy.apply(flat.contiguous(), start, nw, fold.scale, fold.per_row)
 
@@ -579,8 +595,12 @@ def hl_gauss_loss(
     num_bins = edges.numel() - 1
     _check_bins(logits, num_bins)
     batch = logits.shape[:-1]
-    target, mask, weight = _prepare_target(target, batch, mask, weight, nan_policy, validate_args)
     dtype = _compute_dtype(logits.dtype)
+    # the native kernel builds the clipped target itself and counts NaN targets on the way
+    fused = out_of_range == "clip" and _native.usable_for(logits.device.type, dtype)
+    target, mask, weight = _prepare_target(
+        target, batch, mask, weight, nan_policy, validate_args and not fused
+    )
     with _no_autocast(logits.device.type):
         flat = _flat_logits(logits, num_bins, dtype, mask)
         t = target.reshape(-1).to(dtype)
@@ -590,8 +610,25 @@ def hl_gauss_loss(
             min_width = uniform[1] if uniform is not None else _min_width(edges)
         if window is None:
             window = _window_size(sigma, min_width, num_bins)
-        if flat.numel() <= DENSE_MAX_LOGITS:
+        if flat.numel() <= DENSE_MAX_LOGITS and not fused:
             window = num_bins
+        if fused:
+            fold = _Folded(flat.shape[0], reduction, weight, mask, dtype)
+            scale = fold.scale or 1.0
+            if flat.numel() < NATIVE_MIN_LOGITS:  # C target, PyTorch autograd
+                nw, nans = _native.hl_gauss_dense_weights(
+                    t, edges, sigma, window, uniform, fold.rows, scale, dtype
+                )
+                if nans and validate_args and nan_policy == "raise":
+                    raise _nan_error(nans)
+                out = _logp_dot(flat, nw, fold.per_row)
+            else:
+                out, nans = _native.hl_gauss_cross_entropy(
+                    flat, t, edges, sigma, window, uniform, fold.rows, scale, fold.per_row
+                )
+                if nans and validate_args and nan_policy == "raise":
+                    raise _nan_error(nans)
+            return _finish(out, batch, fold, weight, mask)
         if out_of_range == "clip":
             start, p = _hl_gauss_window_fast(t, edges, sigma, window, uniform)
         else:
@@ -691,14 +728,30 @@ def two_hot_loss(
     check_choice("nan_policy", nan_policy, _NAN_POLICIES)
     _check_bins(logits, locations.numel())
     batch = logits.shape[:-1]
-    target, mask, weight = _prepare_target(target, batch, mask, weight, nan_policy, validate_args)
     dtype = _compute_dtype(logits.dtype)
+    fused = _native.usable_for(logits.device.type, dtype)  # C target, NaN count on the way
+    target, mask, weight = _prepare_target(
+        target, batch, mask, weight, nan_policy, validate_args and not fused
+    )
     num_bins = locations.numel()
     with _no_autocast(logits.device.type):
         flat = _flat_logits(logits, num_bins, dtype, mask)
         t = target.reshape(-1).to(dtype)
         if mask is not None:
             t = torch.where(mask.reshape(-1), t, torch.zeros((), dtype=dtype, device=t.device))
+        if fused:
+            fold = _Folded(flat.shape[0], reduction, weight, mask, dtype)
+            dense = flat.numel() < NATIVE_MIN_LOGITS
+            start, w, nans = _native.two_hot_weights(
+                t, locations, uniform, fold.rows, fold.scale or 1.0, dtype, dense
+            )
+            if nans and validate_args and nan_policy == "raise":
+                raise _nan_error(nans)
+            if dense:
+                out = _logp_dot(flat, w, fold.per_row)
+            else:
+                out = _native.cross_entropy(flat, start, w, fold.per_row)
+            return _finish(out, batch, fold, weight, mask)
         if uniform is not None:  # uniform atoms: locate the pair arithmetically
             z0, spacing = uniform
             pos = torch.sub(t, z0).mul_(1.0 / spacing).clamp_(0, num_bins - 1)
@@ -710,7 +763,7 @@ def two_hot_loss(
             index, weights = _two_hot_sparse(t, locations)
             lower_idx = index[:, 0]
         fold = _Folded(flat.shape[0], reduction, weight, mask, dtype)
-        if flat.numel() <= DENSE_MAX_LOGITS and not _native.usable(flat):
+        if flat.numel() <= DENSE_MAX_LOGITS:
             index = torch.stack((lower_idx, lower_idx + 1), dim=-1)
             p = torch.zeros_like(flat).scatter_(1, index, weights)
             out = _dense_cross_entropy(flat, p, fold)

@@ -19,7 +19,9 @@ PATHS = {"dense": 10**12, "window": 0}
 
 @pytest.fixture(params=sorted(PATHS))
 def path(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
+    # both dispatch thresholds: the pure-PyTorch one and the native kernels' one
     monkeypatch.setattr(functional, "DENSE_MAX_LOGITS", PATHS[request.param])
+    monkeypatch.setattr(functional, "NATIVE_MIN_LOGITS", PATHS[request.param] + 1)
     return str(request.param)
 
 

@@ -240,23 +240,96 @@ def test_environment_variable_disables_loading() -> None:
     assert out.stdout.strip() == "False disabled by HLGAUSS_NATIVE=0"
 
 
-def test_functional_losses_use_it() -> None:
-    calls = []
-    original = native.cross_entropy
+def test_functional_losses_use_it(monkeypatch: pytest.MonkeyPatch) -> None:
+    calls: list[str] = []
+    for name in ("cross_entropy", "hl_gauss_cross_entropy", "hl_gauss_dense_weights"):
+        original = getattr(native, name)
 
-    def spy(*args: object, **kwargs: object) -> torch.Tensor:
-        calls.append(args[1] is None)
-        return original(*args, **kwargs)  # type: ignore[arg-type]
+        def spy(*args: object, _f: object = original, _n: str = name, **kw: object) -> object:
+            calls.append(_n)
+            return _f(*args, **kw)  # type: ignore[operator]
 
+        monkeypatch.setattr(native, name, spy)
     edges = torch.linspace(-1.0, 1.0, 12)
-    logits = torch.zeros(4, 11)
-    y = torch.zeros(4)
-    native_cross_entropy = native.cross_entropy
-    try:
-        native.cross_entropy = spy  # type: ignore[assignment]
-        F.hl_gauss_loss(logits, y, edges, sigma=0.1)  # small: dense target
-        F.two_hot_loss(logits, y, edges[1:])  # the two-entry window, even when small
-        F.cross_entropy_with_probs(logits, torch.full((4, 11), 1 / 11))
-    finally:
-        native.cross_entropy = native_cross_entropy  # type: ignore[assignment]
-    assert calls == [True, False, True]
+    small, large = torch.zeros(4, 11), torch.zeros(F.NATIVE_MIN_LOGITS // 11 + 1, 11)
+    for logits in (small, large):
+        y = torch.zeros(logits.shape[0])
+        F.hl_gauss_loss(logits, y, edges, sigma=0.1)
+        F.two_hot_loss(logits, y, edges[1:])
+        F.cross_entropy_with_probs(logits, torch.full(logits.shape, 1 / 11))
+    # small: C target + PyTorch autograd (two-hot and dense CE need no native call); large: fused
+    assert calls == [
+        "hl_gauss_dense_weights",
+        "hl_gauss_cross_entropy",
+        "cross_entropy",
+        "cross_entropy",
+    ]
+
+
+EDGE_SETS = {
+    "uniform": (torch.linspace(-3.0, 5.0, 17), True),
+    "custom": (torch.tensor([-4.0, -1.0, -0.5, 0.0, 0.1, 0.3, 1.0, 2.5, 6.0]), False),
+}
+
+
+@pytest.mark.parametrize("name", sorted(EDGE_SETS))
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_hl_gauss_target_kernels_match_the_torch_path(name: str, dtype: torch.dtype) -> None:
+    edges, is_uniform = EDGE_SETS[name]
+    edges = edges.to(dtype)
+    k = edges.numel() - 1
+    uniform = (float(edges[0]), float(edges[1] - edges[0])) if is_uniform else None
+    # on edges, between them, at both ends, beyond them, far beyond, and NaN
+    y = torch.cat([edges, (edges[1:] + edges[:-1]) / 2, torch.tensor([-1e30, 1e30, 7.0, -9.0])])
+    y = torch.cat([y, torch.tensor([float("nan")])]).to(dtype)
+    sigma = 0.4 if is_uniform else 0.02  # both give windows narrower than the support
+    window = F._window_size(sigma, float((edges[1:] - edges[:-1]).min()), k)
+    assert window < k
+    rows = torch.rand(y.numel(), dtype=dtype)
+    nw, nans = native.hl_gauss_dense_weights(y, edges, sigma, window, uniform, rows, 1.0, dtype)
+    assert nans == 1
+    _, p = F._hl_gauss_window_fast(y, edges, sigma, k, uniform)  # dense, all bins
+    expected = -rows.unsqueeze(-1) * p
+    # the kernels cut the Gaussian 6 sigma out (below float32 resolution; ~1e-9 in float64)
+    tol = 5e-9 if dtype == torch.float64 else 3e-7
+    torch.testing.assert_close(nw[:-1], expected[:-1], rtol=0, atol=tol)
+    assert torch.isnan(nw[-1]).any()
+    # the window form: the same masses, found from the standardised edges
+    x = torch.empty(y.numel(), window + 1, dtype=dtype)
+    start = torch.empty(y.numel(), dtype=torch.int64)
+    edges_kernel = native._KERNELS[dtype][2]
+    lo, width = uniform or (0.0, 1.0)
+    nans = edges_kernel(
+        y.data_ptr(), y.numel(), edges.contiguous().data_ptr(), k, window,
+        native._INV_SQRT2 / sigma, int(uniform is not None), lo, 1.0 / width,
+        start.data_ptr(), x.data_ptr(),
+    )  # fmt: skip
+    assert nans == 1
+    assert int(start.min()) >= 0 and int(start.max()) <= k - window
+    e = torch.special.erf(x[:-1])
+    p_win = torch.diff(e, dim=-1) / (e[:, -1:] - e[:, :1])
+    dense = torch.zeros(y.numel() - 1, k, dtype=dtype)
+    dense.scatter_(1, start[:-1, None] + torch.arange(window), p_win)
+    torch.testing.assert_close(dense, p[:-1], rtol=0, atol=tol)
+
+
+@pytest.mark.parametrize("name", sorted(EDGE_SETS))
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_two_hot_target_kernel_matches_two_hot_probs(name: str, dtype: torch.dtype) -> None:
+    z, is_uniform = EDGE_SETS[name]
+    z = z.to(dtype)
+    uniform = (float(z[0]), float(z[1] - z[0])) if is_uniform else None
+    y = torch.cat([z, (z[1:] + z[:-1]) / 2, torch.tensor([-1e30, 1e30, 7.0, -9.0, 0.05])])
+    y = torch.cat([y, torch.tensor([float("nan")])]).to(dtype)
+    expected = F.two_hot_probs(y[:-1], z)
+    tol = 1e-12 if dtype == torch.float64 else 1e-6
+    _, dense, nans = native.two_hot_weights(y, z, uniform, None, 0.5, dtype, dense=True)
+    assert nans == 1
+    torch.testing.assert_close(dense[:-1], -0.5 * expected, rtol=0, atol=tol)
+    start, w, nans = native.two_hot_weights(y, z, uniform, None, 1.0, dtype, dense=False)
+    assert nans == 1 and start is not None
+    assert int(start.min()) >= 0 and int(start.max()) <= z.numel() - 2
+    scattered = torch.zeros(y.numel() - 1, z.numel(), dtype=dtype)
+    scattered.scatter_add_(1, start[:-1, None] + torch.arange(2), -w[:-1])
+    torch.testing.assert_close(scattered, expected, rtol=0, atol=tol)
+    assert torch.isnan(w[-1]).any()

@@ -31,7 +31,7 @@ from torch import Tensor
 
 __all__ = ["available", "info", "set_enabled"]
 
-_ABI_VERSION = 2
+_ABI_VERSION = 5
 _DIR = Path(__file__).resolve().parent
 #: Logits (rows x bins) from which the kernels split rows over ``torch.get_num_threads()``
 #: threads; below it starting threads costs more than it saves.
@@ -40,8 +40,15 @@ PARALLEL_MIN_LOGITS = 1 << 17
 _P = ctypes.c_void_p
 _I64 = ctypes.c_int64
 _INT = ctypes.c_int
-_FWD_ARGS = [_P, _I64, _I64, _P, _P, _I64, _P, _P, _INT]
-_BWD_ARGS = [_P, _I64, _I64, _P, _P, _I64, _P, _P, _I64, _P, _INT]
+_F64 = ctypes.c_double
+# pointers, sizes, then the target's kind, row factors and scale (see kernels.c)
+_FWD_ARGS = [_P, _I64, _I64, _P, _P, _I64, _INT, _P, _F64, _P, _P, _INT]
+_BWD_ARGS = [_P, _I64, _I64, _P, _P, _I64, _INT, _P, _F64, _P, _P, _I64, _P, _INT]
+_EDGES_ARGS = [_P, _I64, _P, _I64, _I64, _F64, _INT, _F64, _F64, _P, _P]
+_DENSE_ARGS = [_P, _I64, _P, _I64, _I64, _F64, _INT, _F64, _F64, _P, _F64, _P]
+_TWO_HOT_ARGS = [_P, _I64, _P, _I64, _INT, _F64, _F64, _P, _F64, _P, _P, _P]
+_TARGET_WEIGHTS, _TARGET_ERF = 0, 1
+_INV_SQRT2 = 0.7071067811865476
 
 
 def _load() -> tuple[Any, dict[str, Any]]:
@@ -70,9 +77,15 @@ def _load() -> tuple[Any, dict[str, Any]]:
             return None, state
         for suffix in ("f32", "f64"):
             fwd = getattr(lib, f"hlg_ce_forward_{suffix}")
-            fwd.restype, fwd.argtypes = ctypes.c_double, _FWD_ARGS
+            fwd.restype, fwd.argtypes = _F64, _FWD_ARGS
             bwd = getattr(lib, f"hlg_ce_backward_{suffix}")
             bwd.restype, bwd.argtypes = None, _BWD_ARGS
+            edges = getattr(lib, f"hlg_gauss_edges_{suffix}")
+            edges.restype, edges.argtypes = _I64, _EDGES_ARGS
+            dense = getattr(lib, f"hlg_gauss_dense_{suffix}")
+            dense.restype, dense.argtypes = _I64, _DENSE_ARGS
+            two_hot = getattr(lib, f"hlg_two_hot_{suffix}")
+            two_hot.restype, two_hot.argtypes = _I64, _TWO_HOT_ARGS
     except (OSError, AttributeError) as e:  # pragma: no cover - a broken build
         state["reason"] = f"failed to load: {e}"
         return None, state
@@ -83,8 +96,20 @@ def _load() -> tuple[Any, dict[str, Any]]:
 _LIB, _STATE = _load()
 _KERNELS = (
     {
-        torch.float32: (_LIB.hlg_ce_forward_f32, _LIB.hlg_ce_backward_f32),
-        torch.float64: (_LIB.hlg_ce_forward_f64, _LIB.hlg_ce_backward_f64),
+        torch.float32: (
+            _LIB.hlg_ce_forward_f32,
+            _LIB.hlg_ce_backward_f32,
+            _LIB.hlg_gauss_edges_f32,
+            _LIB.hlg_gauss_dense_f32,
+            _LIB.hlg_two_hot_f32,
+        ),
+        torch.float64: (
+            _LIB.hlg_ce_forward_f64,
+            _LIB.hlg_ce_backward_f64,
+            _LIB.hlg_gauss_edges_f64,
+            _LIB.hlg_gauss_dense_f64,
+            _LIB.hlg_two_hot_f64,
+        ),
     }
     if _LIB is not None
     else {}
@@ -125,62 +150,84 @@ def _functorch_active() -> bool:
     return bool(query()) if query is not None else False
 
 
-def usable(logits: Tensor) -> bool:
-    """Whether the native path applies to these ``(N, K)`` compute-dtype logits."""
+def usable_for(device_type: str, dtype: torch.dtype) -> bool:
+    """Whether the native path applies to compute-dtype tensors of this device and dtype."""
     return (
         _ENABLED
         and _LIB is not None
-        and logits.device.type == "cpu"
-        and logits.dtype in _KERNELS
+        and device_type == "cpu"
+        and dtype in _KERNELS
         and not torch.compiler.is_compiling()
         and not _functorch_active()
     )
+
+
+def usable(logits: Tensor) -> bool:
+    """Whether the native path applies to these ``(N, K)`` compute-dtype logits."""
+    return usable_for(logits.device.type, logits.dtype)
 
 
 def _threads(numel: int) -> int:
     return torch.get_num_threads() if numel >= PARALLEL_MIN_LOGITS else 1
 
 
+def _ptr(t: Tensor | None) -> int | None:
+    return None if t is None else t.data_ptr()
+
+
 class _NativeCrossEntropy(torch.autograd.Function):
     """``sum_{n,j} nw[n, j] log_softmax(l_n)[start_n + j]`` (or one value per row), in C.
 
-    ``nw (N, k)`` is the target window pre-scaled by the reduction's row factors and negated
-    (``-r_n p_n``), ``start (N,)`` its first bin (``None``: dense, ``k = K``). The gradient is
-    ``g_n (nw_n - W_n softmax(l_n))`` with ``W_n = sum_j nw[n, j]``. Saves the logits (no copy)
-    and two numbers per row (max, log of the shifted sum), so a retained graph can be
-    differentiated again.
+    ``nw (N, k)`` is each row's window of target weights, negated and scaled by the
+    reduction's row factors (``-r_n p_n``), ``start (N,)`` its first bin (``None``: dense,
+    ``k = K``). ``tgt`` holds ``nw`` itself (``kind`` 0) or, for the clipped HL-Gauss target,
+    ``erf`` of the window's standardised edges, ``(N, k + 1)``, with the row factors ``rows
+    (N,)`` or ``scale`` (``kind`` 1; see ``kernels.c``). The gradient is
+    ``g_n (nw_n - W_n softmax(l_n))`` with ``W_n = sum_j nw[n, j]``. Saves the logits (no copy),
+    the target and two numbers per row (max, log of the shifted sum), so a retained graph can
+    be differentiated again.
     """
 
     @staticmethod
     def forward(  # type: ignore[override]
-        ctx: Any, logits: Tensor, start: Tensor | None, nw: Tensor, per_row: bool
+        ctx: Any,
+        logits: Tensor,
+        start: Tensor | None,
+        tgt: Tensor,
+        kind: int,
+        rows: Tensor | None,
+        scale: float,
+        per_row: bool,
     ) -> Tensor:
         n, num_bins = logits.shape
-        k = nw.shape[1]
-        fwd = _KERNELS[logits.dtype][0]
         stats = torch.empty(n, 2, dtype=logits.dtype)  # row max and log of the shifted sum
-        rows = torch.empty(n, dtype=logits.dtype) if per_row else None
-        total = fwd(
+        out = torch.empty(n, dtype=logits.dtype) if per_row else None
+        total = _KERNELS[logits.dtype][0](
             logits.data_ptr(),
             n,
             num_bins,
-            None if start is None else start.data_ptr(),
-            nw.data_ptr(),
-            k,
+            _ptr(start),
+            tgt.data_ptr(),
+            tgt.shape[1] - (kind == _TARGET_ERF),
+            kind,
+            _ptr(rows),
+            scale,
             stats.data_ptr(),
-            None if rows is None else rows.data_ptr(),
+            _ptr(out),
             _threads(logits.numel()),
         )
-        ctx.save_for_backward(logits, start, nw, stats)
-        ctx.per_row = per_row
-        if rows is not None:
-            return rows
+        ctx.save_for_backward(logits, start, tgt, rows, stats)
+        ctx.kind, ctx.scale, ctx.per_row = kind, scale, per_row
+        if out is not None:
+            return out
         return torch.full((), total, dtype=logits.dtype)
 
     @staticmethod
     @torch.autograd.function.once_differentiable
-    def backward(ctx: Any, g: Tensor) -> tuple[Tensor, None, None, None]:  # type: ignore[override]
-        logits, start, nw, stats = ctx.saved_tensors
+    def backward(  # type: ignore[override]
+        ctx: Any, g: Tensor
+    ) -> tuple[Tensor, None, None, None, None, None, None]:
+        logits, start, tgt, rows, stats = ctx.saved_tensors
         n, num_bins = logits.shape
         g = g.to(logits.dtype).contiguous()
         grad = torch.empty_like(logits, memory_format=torch.contiguous_format)
@@ -188,24 +235,28 @@ class _NativeCrossEntropy(torch.autograd.Function):
             logits.data_ptr(),
             n,
             num_bins,
-            None if start is None else start.data_ptr(),
-            nw.data_ptr(),
-            nw.shape[1],
+            _ptr(start),
+            tgt.data_ptr(),
+            tgt.shape[1] - (ctx.kind == _TARGET_ERF),
+            ctx.kind,
+            _ptr(rows),
+            ctx.scale,
             stats.data_ptr(),
             g.data_ptr(),
             int(ctx.per_row),
             grad.data_ptr(),
             _threads(logits.numel()),
         )
-        return grad, None, None, None
+        return grad, None, None, None, None, None, None
 
 
 def cross_entropy(logits: Tensor, start: Tensor | None, nw: Tensor, per_row: bool) -> Tensor:
-    """The native fused cross-entropy; callers check :func:`usable` first.
+    """The native fused cross-entropy with given target weights; check :func:`usable` first.
 
     Args:
         logits: ``(N, K)`` CPU float32/float64 logits.
-        start: ``(N,)`` int64 first bin of each row's window, or ``None`` for a dense target.
+        start: ``(N,)`` first bin of each row's window, in ``[0, K - k]`` (not checked), or
+            ``None`` for a dense target.
         nw: ``(N, k)`` negated, pre-scaled target window (``k = K`` when ``start`` is None).
         per_row: Return ``(N,)`` row values instead of their sum.
     """
@@ -213,4 +264,153 @@ def cross_entropy(logits: Tensor, start: Tensor | None, nw: Tensor, per_row: boo
     nw = nw.to(logits.dtype).contiguous()
     if start is not None:
         start = start.to(torch.int64).contiguous()
-    return _NativeCrossEntropy.apply(logits, start, nw, per_row)
+    return _NativeCrossEntropy.apply(logits, start, nw, _TARGET_WEIGHTS, None, 1.0, per_row)
+
+
+def hl_gauss_cross_entropy(
+    logits: Tensor,
+    target: Tensor,
+    edges: Tensor,
+    sigma: float,
+    window: int,
+    uniform: tuple[float, float] | None,
+    rows: Tensor | None,
+    scale: float,
+    per_row: bool,
+) -> tuple[Tensor, int]:
+    """The clipped HL-Gauss cross-entropy with its target built in C (paper §3.1).
+
+    Targets are clamped into the support; each row's ``window`` bins around the target (all
+    ``K`` when ``window >= K``) get ``erf`` differences of the Gaussian, renormalised: the
+    maths of ``functional._hl_gauss_window_fast``, with only the ``erf`` left to PyTorch.
+
+    Args:
+        logits: ``(N, K)`` CPU float32/float64 logits.
+        target: ``(N,)`` targets.
+        edges: ``(K + 1,)`` increasing edges.
+        sigma: The Gaussian's standard deviation (value units).
+        window: Bins per row.
+        uniform: ``(edges[0], bin_width)`` for uniform edges (arithmetic bin lookup).
+        rows: ``(N,)`` row factors ``r_n`` of the reduction, or ``None`` to use ``scale``.
+        scale: The row factor when ``rows`` is None (``1/N`` for a mean, 1 for a sum or
+            per-row values).
+        per_row: Return ``(N,)`` row values instead of their weighted sum.
+
+    Returns:
+        The loss and the number of NaN targets (their rows are NaN; the caller raises).
+    """
+    logits = logits.contiguous()
+    dtype = logits.dtype
+    n, num_bins = logits.shape
+    window = min(window, num_bins)
+    y = target.to(dtype).contiguous()
+    e = edges.to(dtype).contiguous()
+    x = torch.empty(n, window + 1, dtype=dtype)
+    start = torch.empty(n, dtype=torch.int64) if window < num_bins else None
+    lo, width = uniform if uniform is not None else (0.0, 1.0)
+    nans = _KERNELS[dtype][2](
+        y.data_ptr(),
+        n,
+        e.data_ptr(),
+        num_bins,
+        window,
+        _INV_SQRT2 / sigma,
+        int(uniform is not None),
+        lo,
+        1.0 / width,
+        _ptr(start),
+        x.data_ptr(),
+    )
+    x.erf_()
+    if rows is not None:
+        rows = rows.to(dtype).contiguous()
+    out = _NativeCrossEntropy.apply(logits, start, x, _TARGET_ERF, rows, scale, per_row)
+    return out, int(nans)
+
+
+def hl_gauss_dense_weights(
+    target: Tensor,
+    edges: Tensor,
+    sigma: float,
+    window: int,
+    uniform: tuple[float, float] | None,
+    rows: Tensor | None,
+    scale: float,
+    dtype: torch.dtype,
+) -> tuple[Tensor, int]:
+    """The clipped HL-Gauss target of a small batch as dense weights ``-r_n p_n``, in C.
+
+    One kernel call instead of a dozen small ops; the cross-entropy then runs through
+    PyTorch's own ``log_softmax`` autograd, which at these sizes costs less than a custom
+    autograd function (and stays differentiable twice). ``erf`` is libm's, in the window of
+    bins around each target; bins beyond it are exactly 0 (their mass is below the dtype's
+    resolution).
+
+    Returns:
+        ``(N, K)`` weights and the number of NaN targets (their rows are NaN).
+    """
+    num_bins = edges.numel() - 1
+    y = target.to(dtype).contiguous()
+    e = edges.to(dtype).contiguous()
+    n = y.numel()
+    nw = torch.empty(n, num_bins, dtype=dtype)
+    lo, width = uniform if uniform is not None else (0.0, 1.0)
+    if rows is not None:
+        rows = rows.to(dtype).contiguous()
+    nans = _KERNELS[dtype][3](
+        y.data_ptr(),
+        n,
+        e.data_ptr(),
+        num_bins,
+        min(window, num_bins),
+        _INV_SQRT2 / sigma,
+        int(uniform is not None),
+        lo,
+        1.0 / width,
+        _ptr(rows),
+        scale,
+        nw.data_ptr(),
+    )
+    return nw, int(nans)
+
+
+def two_hot_weights(
+    target: Tensor,
+    locations: Tensor,
+    uniform: tuple[float, float] | None,
+    rows: Tensor | None,
+    scale: float,
+    dtype: torch.dtype,
+    dense: bool,
+) -> tuple[Tensor | None, Tensor, int]:
+    """The Two-Hot target as weights ``-r_n p_n``, in C (paper §3.1).
+
+    Returns:
+        ``(start, w, nans)``: with ``dense`` False, ``start (N,)`` and the pair's weights
+        ``w (N, 2)`` (a window of 2 for :func:`cross_entropy`); with ``dense`` True, ``None``
+        and ``(N, K)`` weights. ``nans`` counts NaN targets (their rows are NaN).
+    """
+    num_bins = locations.numel()
+    y = target.to(dtype).contiguous()
+    z = locations.to(dtype).contiguous()
+    n = y.numel()
+    start = None if dense else torch.empty(n, dtype=torch.int64)
+    w = torch.empty(n, num_bins if dense else 2, dtype=dtype)
+    z0, spacing = uniform if uniform is not None else (0.0, 1.0)
+    if rows is not None:
+        rows = rows.to(dtype).contiguous()
+    nans = _KERNELS[dtype][4](
+        y.data_ptr(),
+        n,
+        z.data_ptr(),
+        num_bins,
+        int(uniform is not None),
+        z0,
+        1.0 / spacing,
+        _ptr(rows),
+        scale,
+        _ptr(start),
+        None if dense else w.data_ptr(),
+        w.data_ptr() if dense else None,
+    )
+    return start, w, int(nans)

@@ -220,18 +220,42 @@ HLG_INLINE void grad_row_f64(const double *l, int64_t K, double m, double logs, 
         }                                                                                      \
         for (; j < k; ++j) a0 += w[j] * ((l[j] - m) - logs);                                   \
         return (a0 + a1) + (a2 + a3);                                                          \
+    } \
+    /* the same with w_j = f (e_{j+1} - e_j) from a window of erf edges e[0..k] */             \
+    HLG_INLINE T erf_window_dot_##SUF(const T *e, T f, const T *l, int64_t k, T m, T logs) {    \
+        T a0 = 0, a1 = 0, a2 = 0, a3 = 0;                                                      \
+        int64_t j = 0;                                                                         \
+        for (; j + 4 <= k; j += 4) {                                                           \
+            a0 += (e[j + 1] - e[j]) * ((l[j] - m) - logs);                                     \
+            a1 += (e[j + 2] - e[j + 1]) * ((l[j + 1] - m) - logs);                             \
+            a2 += (e[j + 3] - e[j + 2]) * ((l[j + 2] - m) - logs);                             \
+            a3 += (e[j + 4] - e[j + 3]) * ((l[j + 3] - m) - logs);                             \
+        }                                                                                      \
+        for (; j < k; ++j) a0 += (e[j + 1] - e[j]) * ((l[j] - m) - logs);                      \
+        return f * ((a0 + a1) + (a2 + a3));                                                    \
     }
 HLG_WINDOW_DOT(float, f32)
 HLG_WINDOW_DOT(double, f64)
 
-#define HLG_ROW_KERNELS(T, SUF)                                                      \
+/* How a row's window of target weights nw[0..k) is given (the `kind` argument):
+ *   HLG_TARGET_WEIGHTS  tgt (n, k) holds nw itself, negated and scaled by the caller;
+ *   HLG_TARGET_ERF      tgt (n, k + 1) holds erf of the window's standardised edges (the clipped
+ *                       HL-Gauss target, paper §3.1): nw_j = -r_n (E_{j+1} - E_j) / (E_k - E_0),
+ *                       with r_n = rows[n], or `scale` when rows is NULL. */
+#define HLG_TARGET_WEIGHTS 0
+#define HLG_TARGET_ERF 1
+
+#define HLG_ROW_KERNELS(T, SUF, ERF)                                                           \
     typedef struct {                                                                           \
         const T *logits;                                                                       \
         int64_t K;                                                                             \
         const int64_t *start;                                                                  \
-        const T *nw;                                                                           \
+        const T *tgt;                                                                          \
         int64_t k;                                                                             \
-        T *stats; /* (n, 2): row max, log of the shifted sum */                              \
+        int kind;                                                                              \
+        const T *rowf;                                                                         \
+        T scale;                                                                               \
+        T *stats; /* (n, 2): row max, log of the shifted sum */                                \
         T *rows;                                                                               \
         const T *g;                                                                            \
         int64_t g_per_row;                                                                     \
@@ -240,17 +264,32 @@ HLG_WINDOW_DOT(double, f64)
         double total;                                                                          \
     } job_##SUF;                                                                               \
                                                                                                \
+    /* row n's weight j: nw itself, or -r_n (E_{j+1} - E_j) / (E_k - E_0) from the erf edges */ \
+    HLG_INLINE T row_factor_##SUF(const job_##SUF *a, int64_t n) {                             \
+        if (a->kind == HLG_TARGET_WEIGHTS) return 1;                                           \
+        const T *e = a->tgt + n * (a->k + 1);                                                  \
+        return -(a->rowf ? a->rowf[n] : a->scale) / (e[a->k] - e[0]);                          \
+    }                                                                                          \
+    HLG_INLINE T weight_##SUF(const job_##SUF *a, const T *t, T f, int64_t j) {                \
+        return a->kind == HLG_TARGET_WEIGHTS ? t[j] : f * (t[j + 1] - t[j]);                   \
+    }                                                                                          \
+    HLG_INLINE const T *row_target_##SUF(const job_##SUF *a, int64_t n) {                      \
+        return a->tgt + n * (a->k + (a->kind == HLG_TARGET_ERF));                              \
+    }                                                                                          \
+                                                                                               \
     static void *fwd_job_##SUF(void *arg) {                                                    \
         job_##SUF *a = (job_##SUF *)arg;                                                       \
         const int64_t K = a->K, k = a->k;                                                      \
         double total = 0.0;                                                                    \
         for (int64_t n = a->r0; n < a->r1; ++n) {                                              \
             const T *l = a->logits + n * K;                                                    \
-            const T *w = a->nw + n * k;                                                        \
+            const T *t = row_target_##SUF(a, n);                                               \
             const T *lw = l + (a->start ? a->start[n] : 0);                                    \
             T m;                                                                               \
             const T logs = lse_row_##SUF(l, K, &m);                                            \
-            const T v = window_dot_##SUF(w, lw, k, m, logs);                                   \
+            const T v = a->kind == HLG_TARGET_WEIGHTS                                          \
+                            ? window_dot_##SUF(t, lw, k, m, logs)                              \
+                            : erf_window_dot_##SUF(t, row_factor_##SUF(a, n), lw, k, m, logs); \
             a->stats[2 * n] = m;                                                               \
             a->stats[2 * n + 1] = logs;                                                        \
             if (a->rows) a->rows[n] = v;                                                       \
@@ -265,16 +304,17 @@ HLG_WINDOW_DOT(double, f64)
         const int64_t K = a->K, k = a->k;                                                      \
         for (int64_t n = a->r0; n < a->r1; ++n) {                                              \
             const T *l = a->logits + n * K;                                                    \
-            const T *w = a->nw + n * k;                                                        \
+            const T *t = row_target_##SUF(a, n);                                               \
+            const T f = row_factor_##SUF(a, n);                                                \
             T *d = a->grad + n * K;                                                            \
             const T g = a->g_per_row ? a->g[n] : a->g[0];                                      \
             T wsum = 0;                                                                        \
-            for (int64_t j = 0; j < k; ++j) wsum += w[j];                                      \
-            const T c = -g * wsum;                                                             \
-            grad_row_##SUF(l, K, a->stats[2 * n], a->stats[2 * n + 1], c, d);                  \
+            for (int64_t j = 0; j < k; ++j) wsum += weight_##SUF(a, t, f, j);                  \
+            grad_row_##SUF(l, K, a->stats[2 * n], a->stats[2 * n + 1], -g * wsum, d);          \
             T *dw = d + (a->start ? a->start[n] : 0);                                          \
-            for (int64_t j = 0; j < k; ++j) dw[j] += g * w[j];                                 \
+            for (int64_t j = 0; j < k; ++j) dw[j] += g * weight_##SUF(a, t, f, j);             \
         }                                                                                      \
+        a->total = 0.0;                                                                        \
         return NULL;                                                                           \
     }                                                                                          \
                                                                                                \
@@ -308,26 +348,163 @@ HLG_WINDOW_DOT(double, f64)
         return total;                                                                          \
     }                                                                                          \
                                                                                                \
+    /* Returns the sum of the rows' values; with `rows`, also writes each row's value. */       \
     HLG_API double hlg_ce_forward_##SUF(const T *logits, int64_t n, int64_t K,                 \
-                                        const int64_t *start, const T *nw, int64_t k, T *stats,\
+                                        const int64_t *start, const T *tgt, int64_t k,         \
+                                        int kind, const T *rowf, double scale, T *stats,       \
                                         T *rows, int nthreads) {                               \
-        job_##SUF a = {logits, K, start, nw, k, stats, rows, NULL, 0, NULL, 0, n, 0.0};        \
+        job_##SUF a = {logits, K,    start, tgt,  k, kind, rowf, (T)scale,                     \
+                       stats,  rows, NULL,  0,    NULL, 0, n, 0.0};                            \
         return run_##SUF(fwd_job_##SUF, &a, n, nthreads);                                      \
     }                                                                                          \
                                                                                                \
-    HLG_API void hlg_ce_backward_##SUF(const T *logits, int64_t n, int64_t K,                  \
-                                       const int64_t *start, const T *nw, int64_t k,           \
-                                       const T *stats, const T *g, int64_t g_per_row, T *grad, \
-                                       int nthreads) {                                         \
-        job_##SUF a = {logits, K, start, nw, k, (T *)stats, NULL, g, g_per_row, grad, 0, n, 0.0}; \
+    /* Writes grad = g_n (nw_n - W_n softmax(l_n)). */                                         \
+    HLG_API void hlg_ce_backward_##SUF(const T *logits, int64_t n, int64_t K,                \
+                                         const int64_t *start, const T *tgt, int64_t k,        \
+                                         int kind, const T *rowf, double scale,                \
+                                         const T *stats, const T *g, int64_t g_per_row,        \
+                                         T *grad, int nthreads) {                              \
+        job_##SUF a = {logits, K,    start, tgt, k,         kind, rowf, (T)scale,              \
+                       (T *)stats, NULL, g,     g_per_row, grad, 0,    n,    0.0};             \
         run_##SUF(bwd_job_##SUF, &a, n, nthreads);                                             \
+    }                                                                                          \
+                                                                                               \
+    /* Target y clamped into [edges[0], edges[K]] (NaN stays NaN) and the first bin of its    \
+     * window of `window` bins, centred on y's bin and kept inside the support. Uniform       \
+     * supports (`uniform` != 0) find the bin as floor((y - lo) * inv_width), others by binary \
+     * search (torch.bucketize(right=True) on the interior edges); NaN looks up 0. */         \
+    HLG_INLINE int64_t gauss_row_##SUF(T *v, const T *edges, int64_t K, int64_t window,        \
+                                       int uniform, double lo, double inv_width) {             \
+        const T e0 = edges[0], eK = edges[K];                                                  \
+        *v = *v < e0 ? e0 : (*v > eK ? eK : *v);                                               \
+        if (window >= K) return 0;                                                             \
+        const T vi = *v != *v ? (T)0 : *v;                                                     \
+        int64_t bin;                                                                           \
+        if (uniform) {                                                                         \
+            bin = (int64_t)floor((double)((vi - (T)lo) * (T)inv_width));                       \
+        } else {                                                                               \
+            int64_t lo_i = 1, hi_i = K; /* first interior edge above vi, in edges[1..K-1] */   \
+            while (lo_i < hi_i) {                                                              \
+                const int64_t mid = (lo_i + hi_i) / 2;                                         \
+                if (edges[mid] <= vi)                                                          \
+                    lo_i = mid + 1;                                                            \
+                else                                                                           \
+                    hi_i = mid;                                                                \
+            }                                                                                  \
+            bin = lo_i - 1;                                                                    \
+        }                                                                                      \
+        const int64_t s = bin - window / 2, last = K - window;                                 \
+        return s < 0 ? 0 : (s > last ? last : s);                                              \
+    }                                                                                          \
+                                                                                               \
+    /* The clipped HL-Gauss target's first step (paper §3.1): per target, its window's first   \
+     * bin start[n] (not written when window == K) and standardised edges                      \
+     * x[n, j] = (edges[start + j] - y) * c, c = 1 / (sigma sqrt 2), j = 0..window; the caller \
+     * takes erf and passes x to the cross-entropy as HLG_TARGET_ERF. Returns the number of    \
+     * NaN targets (their rows come out NaN). */                                               \
+    HLG_API int64_t hlg_gauss_edges_##SUF(const T *y, int64_t n, const T *edges, int64_t K,     \
+                                          int64_t window, double c, int uniform, double lo,    \
+                                          double inv_width, int64_t *start, T *x) {            \
+        int64_t nans = 0;                                                                      \
+        for (int64_t i = 0; i < n; ++i) {                                                      \
+            T v = y[i];                                                                        \
+            nans += v != v;                                                                    \
+            const int64_t s = gauss_row_##SUF(&v, edges, K, window, uniform, lo, inv_width);   \
+            if (window < K) start[i] = s;                                                      \
+            T *xr = x + i * (window + 1);                                                      \
+            for (int64_t j = 0; j <= window; ++j) xr[j] = (edges[s + j] - v) * (T)c;           \
+        }                                                                                      \
+        return nans;                                                                           \
+    }                                                                                          \
+                                                                                               \
+    /* The whole clipped HL-Gauss target as dense weights for a small batch:                   \
+     * nw[n, :] = -r_n p_n (r_n = rows[n], or scale when rows is NULL), with the Gaussian's    \
+     * erf differences in the window around y renormalised, and exact zeros elsewhere (beyond  \
+     * the window the masses are below float32 resolution). Returns the number of NaN targets. */ \
+    HLG_API int64_t hlg_gauss_dense_##SUF(const T *y, int64_t n, const T *edges, int64_t K,     \
+                                          int64_t window, double c, int uniform, double lo,    \
+                                          double inv_width, const T *rowf, double scale,       \
+                                          T *nw) {                                             \
+        int64_t nans = 0;                                                                      \
+        if (window > K) window = K;                                                            \
+        for (int64_t i = 0; i < n; ++i) {                                                      \
+            T v = y[i];                                                                        \
+            nans += v != v;                                                                    \
+            const int64_t s = gauss_row_##SUF(&v, edges, K, window, uniform, lo, inv_width);   \
+            T *out = nw + i * K;                                                               \
+            memset(out, 0, (size_t)K * sizeof(T));                                             \
+            T prev = ERF((edges[s] - v) * (T)c), first = prev;                                 \
+            for (int64_t j = 0; j < window; ++j) {                                             \
+                const T cur = ERF((edges[s + j + 1] - v) * (T)c);                              \
+                out[s + j] = cur - prev;                                                       \
+                prev = cur;                                                                    \
+            }                                                                                  \
+            const T f = -(rowf ? rowf[i] : (T)scale) / (prev - first);                         \
+            for (int64_t j = 0; j < window; ++j) out[s + j] *= f;                              \
+        }                                                                                      \
+        return nans;                                                                           \
     }
 
-HLG_ROW_KERNELS(float, f32)
-HLG_ROW_KERNELS(double, f64)
+/* Two-Hot target (paper §3.1; MuZero): y clamped into [z_0, z_{K-1}] splits its mass between
+ * the two atoms around it, p_lo = (z_hi - y) / (z_hi - z_lo), p_hi = 1 - p_lo. Writes
+ * nw = -r_n (p_lo, p_hi) at start[n] = lo as a window of 2 (w (n, 2), start), or densely into
+ * dense (n, K) when it is not NULL. Uniform atoms (`uniform` != 0) locate the pair as
+ * floor((y - z0) * inv_spacing), others by binary search. Returns the number of NaN targets. */
+#define HLG_TWO_HOT(T, SUF)                                                                    \
+    HLG_API int64_t hlg_two_hot_##SUF(const T *y, int64_t n, const T *z, int64_t K,            \
+                                      int uniform, double z0, double inv_spacing,              \
+                                      const T *rowf, double scale, int64_t *start, T *w,       \
+                                      T *dense) {                                              \
+        int64_t nans = 0;                                                                      \
+        for (int64_t i = 0; i < n; ++i) {                                                      \
+            const T v = y[i];                                                                  \
+            nans += v != v;                                                                    \
+            int64_t lo;                                                                        \
+            T frac;                                                                            \
+            if (uniform) {                                                                     \
+                T pos = (v - (T)z0) * (T)inv_spacing;                                          \
+                pos = pos < 0 ? 0 : (pos > (T)(K - 1) ? (T)(K - 1) : pos);                     \
+                const T fl = pos != pos ? (T)0 : floor(pos);                                   \
+                lo = (int64_t)fl > K - 2 ? K - 2 : (int64_t)fl;                                \
+                frac = pos - (T)lo;                                                            \
+            } else {                                                                           \
+                T c = v < z[0] ? z[0] : (v > z[K - 1] ? z[K - 1] : v);                         \
+                const T ci = c != c ? (T)0 : c;                                                \
+                int64_t a = 0, b = K; /* first atom above ci */                                \
+                while (a < b) {                                                                \
+                    const int64_t mid = (a + b) / 2;                                           \
+                    if (z[mid] <= ci)                                                          \
+                        a = mid + 1;                                                           \
+                    else                                                                       \
+                        b = mid;                                                               \
+                }                                                                              \
+                lo = a - 1;                                                                    \
+                lo = lo < 0 ? 0 : (lo > K - 2 ? K - 2 : lo);                                   \
+                frac = (c - z[lo]) / (z[lo + 1] - z[lo]);                                      \
+                frac = frac < 0 ? 0 : (frac > 1 ? 1 : frac); /* NaN stays NaN */               \
+            }                                                                                  \
+            const T r = -(rowf ? rowf[i] : (T)scale);                                          \
+            if (dense) {                                                                       \
+                T *out = dense + i * K;                                                        \
+                memset(out, 0, (size_t)K * sizeof(T));                                         \
+                out[lo] = r * (1 - frac);                                                      \
+                out[lo + 1] = r * frac;                                                        \
+            } else {                                                                           \
+                start[i] = lo;                                                                 \
+                w[2 * i] = r * (1 - frac);                                                     \
+                w[2 * i + 1] = r * frac;                                                       \
+            }                                                                                  \
+        }                                                                                      \
+        return nans;                                                                           \
+    }
+HLG_TWO_HOT(float, f32)
+HLG_TWO_HOT(double, f64)
+
+HLG_ROW_KERNELS(float, f32, erff)
+HLG_ROW_KERNELS(double, f64, erf)
 
 /* ABI version: bump when a signature changes; the loader refuses a mismatch. */
-HLG_API int hlg_abi_version(void) { return 2; }
+HLG_API int hlg_abi_version(void) { return 5; }
 
 /* Vector width this build was compiled for (4, 8 or 16 float lanes). */
 HLG_API int hlg_lanes(void) { return W; }
