@@ -147,7 +147,10 @@ def _flat_logits(logits: Tensor, num_bins: int, dtype: torch.dtype, mask: Tensor
     Selected with ``where``, so a NaN or inf logit there reaches neither the loss nor any
     gradient.
     """
-    flat = logits.reshape(-1, num_bins).to(dtype)
+    # a 2-D input needs no reshape (which would add an autograd node to every step)
+    flat = logits if logits.ndim == 2 else logits.reshape(-1, num_bins)
+    if flat.dtype != dtype:
+        flat = flat.to(dtype)
     if mask is None:
         return flat
     zero = torch.zeros((), dtype=dtype, device=flat.device)

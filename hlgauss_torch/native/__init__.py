@@ -175,6 +175,13 @@ def _ptr(t: Tensor | None) -> int | None:
     return None if t is None else t.data_ptr()
 
 
+def _dense(t: Tensor, dtype: torch.dtype) -> Tensor:
+    """``t`` in ``dtype`` and contiguous, without a call when it already is."""
+    if t.dtype != dtype:
+        t = t.to(dtype)
+    return t if t.is_contiguous() else t.contiguous()
+
+
 class _NativeCrossEntropy(torch.autograd.Function):
     """``sum_{n,j} nw[n, j] log_softmax(l_n)[start_n + j]`` (or one value per row), in C.
 
@@ -303,8 +310,7 @@ def hl_gauss_cross_entropy(
     dtype = logits.dtype
     n, num_bins = logits.shape
     window = min(window, num_bins)
-    y = target.to(dtype).contiguous()
-    e = edges.to(dtype).contiguous()
+    y, e = _dense(target, dtype), _dense(edges, dtype)
     x = torch.empty(n, window + 1, dtype=dtype)
     start = torch.empty(n, dtype=torch.int64) if window < num_bins else None
     lo, width = uniform if uniform is not None else (0.0, 1.0)
@@ -323,7 +329,7 @@ def hl_gauss_cross_entropy(
     )
     x.erf_()
     if rows is not None:
-        rows = rows.to(dtype).contiguous()
+        rows = _dense(rows, dtype)
     out = _NativeCrossEntropy.apply(logits, start, x, _TARGET_ERF, rows, scale, per_row)
     return out, int(nans)
 
@@ -350,13 +356,12 @@ def hl_gauss_dense_weights(
         ``(N, K)`` weights and the number of NaN targets (their rows are NaN).
     """
     num_bins = edges.numel() - 1
-    y = target.to(dtype).contiguous()
-    e = edges.to(dtype).contiguous()
+    y, e = _dense(target, dtype), _dense(edges, dtype)
     n = y.numel()
     nw = torch.empty(n, num_bins, dtype=dtype)
     lo, width = uniform if uniform is not None else (0.0, 1.0)
     if rows is not None:
-        rows = rows.to(dtype).contiguous()
+        rows = _dense(rows, dtype)
     nans = _KERNELS[dtype][3](
         y.data_ptr(),
         n,
@@ -391,14 +396,13 @@ def two_hot_weights(
         and ``(N, K)`` weights. ``nans`` counts NaN targets (their rows are NaN).
     """
     num_bins = locations.numel()
-    y = target.to(dtype).contiguous()
-    z = locations.to(dtype).contiguous()
+    y, z = _dense(target, dtype), _dense(locations, dtype)
     n = y.numel()
     start = None if dense else torch.empty(n, dtype=torch.int64)
     w = torch.empty(n, num_bins if dense else 2, dtype=dtype)
     z0, spacing = uniform if uniform is not None else (0.0, 1.0)
     if rows is not None:
-        rows = rows.to(dtype).contiguous()
+        rows = _dense(rows, dtype)
     nans = _KERNELS[dtype][4](
         y.data_ptr(),
         n,
