@@ -827,6 +827,11 @@ def categorical_projection(
             g = _as_batch(discounts, batch, "discounts", "next_probs").to(dtype)
         else:
             g = torch.as_tensor(discounts, dtype=dtype, device=q.device)
+        if _native.usable(q) and (g.ndim == 0 or g.shape == r.shape):
+            out = _native.categorical_projection(
+                q.reshape(-1, k), r.reshape(-1), g.reshape(-1), d.reshape(-1), locations
+            )
+            return out.reshape(q.shape)
         z = locations.to(dtype)
         gz = (g * (1.0 - d)).unsqueeze(-1) * z  # (*batch, K)
         r = r.unsqueeze(-1)

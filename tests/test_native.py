@@ -333,3 +333,30 @@ def test_two_hot_target_kernel_matches_two_hot_probs(name: str, dtype: torch.dty
     scattered.scatter_add_(1, start[:-1, None] + torch.arange(2), -w[:-1])
     torch.testing.assert_close(scattered, expected, rtol=0, atol=tol)
     assert torch.isnan(w[-1]).any()
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_c51_projection_matches_the_torch_path(dtype: torch.dtype) -> None:
+    g = torch.Generator().manual_seed(5)
+    n, k = 300, 51
+    z = torch.linspace(-10.0, 10.0, k, dtype=dtype)
+    q = torch.softmax(3 * torch.randn(n, k, generator=g, dtype=dtype), -1)
+    r = 8 * torch.randn(n, generator=g, dtype=dtype)
+    r[:5] = torch.tensor([1e30, -1e30, 10.0, -10.0, 0.0], dtype=dtype)  # ends, on an atom
+    dones = torch.rand(n, generator=g) < 0.2
+    gammas = torch.rand(n, generator=g, dtype=dtype) * 1.2
+    gammas[5:10] = -0.5  # Tz decreasing along the atoms: the bracket search restarts
+    for discounts in (0.99, gammas):
+        out = F.categorical_projection(q, r, discounts, dones, z)
+        previous = native.set_enabled(False)
+        try:
+            ref = F.categorical_projection(q, r, discounts, dones, z)
+        finally:
+            native.set_enabled(previous)
+        tol = 1e-12 if dtype == torch.float64 else 2e-6
+        torch.testing.assert_close(out, ref, rtol=0, atol=tol)
+        torch.testing.assert_close(out.sum(-1), torch.ones(n, dtype=dtype), rtol=0, atol=tol)
+    r_nan = r.clone()
+    r_nan[0] = float("nan")
+    out = F.categorical_projection(q, r_nan, 0.99, dones, z)
+    assert torch.isnan(out[0]).any() and torch.isfinite(out[1:]).all()

@@ -31,11 +31,12 @@ from torch import Tensor
 
 __all__ = ["available", "info", "set_enabled"]
 
-_ABI_VERSION = 5
+_ABI_VERSION = 6
 _DIR = Path(__file__).resolve().parent
 #: Logits (rows x bins) from which the kernels split rows over ``torch.get_num_threads()``
-#: threads; below it starting threads costs more than it saves.
-PARALLEL_MIN_LOGITS = 1 << 17
+#: threads. Each call starts its threads (about 50 us each on the development VM), so below
+#: about a million logits one thread is faster.
+PARALLEL_MIN_LOGITS = 1 << 20
 
 _P = ctypes.c_void_p
 _I64 = ctypes.c_int64
@@ -47,6 +48,7 @@ _BWD_ARGS = [_P, _I64, _I64, _P, _P, _I64, _INT, _P, _F64, _P, _P, _I64, _P, _IN
 _EDGES_ARGS = [_P, _I64, _P, _I64, _I64, _F64, _INT, _F64, _F64, _P, _P]
 _DENSE_ARGS = [_P, _I64, _P, _I64, _I64, _F64, _INT, _F64, _F64, _P, _F64, _P]
 _TWO_HOT_ARGS = [_P, _I64, _P, _I64, _INT, _F64, _F64, _P, _F64, _P, _P, _P]
+_C51_ARGS = [_P, _I64, _I64, _P, _P, _INT, _P, _P, _P]
 _TARGET_WEIGHTS, _TARGET_ERF = 0, 1
 _INV_SQRT2 = 0.7071067811865476
 
@@ -86,6 +88,8 @@ def _load() -> tuple[Any, dict[str, Any]]:
             dense.restype, dense.argtypes = _I64, _DENSE_ARGS
             two_hot = getattr(lib, f"hlg_two_hot_{suffix}")
             two_hot.restype, two_hot.argtypes = _I64, _TWO_HOT_ARGS
+            c51 = getattr(lib, f"hlg_c51_project_{suffix}")
+            c51.restype, c51.argtypes = None, _C51_ARGS
     except (OSError, AttributeError) as e:  # pragma: no cover - a broken build
         state["reason"] = f"failed to load: {e}"
         return None, state
@@ -102,6 +106,7 @@ _KERNELS = (
             _LIB.hlg_gauss_edges_f32,
             _LIB.hlg_gauss_dense_f32,
             _LIB.hlg_two_hot_f32,
+            _LIB.hlg_c51_project_f32,
         ),
         torch.float64: (
             _LIB.hlg_ce_forward_f64,
@@ -109,6 +114,7 @@ _KERNELS = (
             _LIB.hlg_gauss_edges_f64,
             _LIB.hlg_gauss_dense_f64,
             _LIB.hlg_two_hot_f64,
+            _LIB.hlg_c51_project_f64,
         ),
     }
     if _LIB is not None
@@ -418,3 +424,30 @@ def two_hot_weights(
         w.data_ptr() if dense else None,
     )
     return start, w, int(nans)
+
+
+def categorical_projection(
+    q: Tensor, rewards: Tensor, discounts: Tensor, dones: Tensor, locations: Tensor
+) -> Tensor:
+    """C51's projection in C (paper eq. 3.4); see ``functional.categorical_projection``.
+
+    ``q (N, K)`` probabilities, ``(N,)`` rewards and dones, ``(N,)`` or one-element discounts,
+    all in the compute dtype.
+    """
+    dtype = q.dtype
+    q, r, d = _dense(q, dtype), _dense(rewards, dtype), _dense(dones, dtype)
+    z, g = _dense(locations, dtype), _dense(discounts, dtype)
+    n, num_bins = q.shape
+    out = torch.empty_like(q)
+    _KERNELS[dtype][5](
+        q.data_ptr(),
+        n,
+        num_bins,
+        r.data_ptr(),
+        g.data_ptr(),
+        int(g.numel() > 1),
+        d.data_ptr(),
+        z.data_ptr(),
+        out.data_ptr(),
+    )
+    return out

@@ -500,11 +500,48 @@ HLG_WINDOW_DOT(double, f64)
 HLG_TWO_HOT(float, f32)
 HLG_TWO_HOT(double, f64)
 
+/* C51's projection (paper eq. 3.4; Bellemare et al. 2017): atom j of row n moves to
+ * Tz = clamp(r_n + g_n z_j, z_0, z_{K-1}), g_n = gamma_n (1 - done_n), and its probability
+ * q[n, j] is split between the two atoms around Tz. The fraction is computed as
+ * (r + (g z_j - z_lo)) / (z_hi - z_lo), so no cancellation of r against a large |z|, and
+ * clamped to [0, 1]. Tz is non-decreasing in j when g_n >= 0, so the bracketing atom is found
+ * by walking forward (O(K) per row); otherwise (or after a NaN) by a fresh walk from atom 0.
+ * `gamma` holds n values when gamma_per_row, else one; out (n, K) is overwritten. */
+#define HLG_C51(T, SUF)                                                                        \
+    HLG_API void hlg_c51_project_##SUF(const T *q, int64_t n, int64_t K, const T *r,           \
+                                       const T *gamma, int gamma_per_row, const T *done,       \
+                                       const T *z, T *out) {                                   \
+        for (int64_t i = 0; i < n; ++i) {                                                      \
+            const T *qi = q + i * K;                                                           \
+            T *o = out + i * K;                                                                \
+            memset(o, 0, (size_t)K * sizeof(T));                                               \
+            const T g = (gamma_per_row ? gamma[i] : gamma[0]) * (1 - done[i]), ri = r[i];      \
+            int64_t lo = 0;                                                                    \
+            T prev = -INFINITY;                                                                \
+            for (int64_t j = 0; j < K; ++j) {                                                  \
+                const T gz = g * z[j];                                                         \
+                T tz = ri + gz;                                                                \
+                tz = tz < z[0] ? z[0] : (tz > z[K - 1] ? z[K - 1] : tz);                       \
+                const T ti = tz != tz ? (T)0 : tz;                                             \
+                if (!(ti >= prev)) lo = 0; /* not monotone (g < 0, NaN): walk afresh */        \
+                prev = ti;                                                                     \
+                while (lo < K - 2 && z[lo + 1] <= ti) ++lo;                                    \
+                const T zl = z[lo], zh = z[lo + 1];                                            \
+                T frac = (ri + (gz - zl)) / (zh - zl);                                         \
+                frac = frac < 0 ? 0 : (frac > 1 ? 1 : frac); /* NaN stays NaN */               \
+                o[lo] += qi[j] * (1 - frac);                                                   \
+                o[lo + 1] += qi[j] * frac;                                                     \
+            }                                                                                  \
+        }                                                                                      \
+    }
+HLG_C51(float, f32)
+HLG_C51(double, f64)
+
 HLG_ROW_KERNELS(float, f32, erff)
 HLG_ROW_KERNELS(double, f64, erf)
 
 /* ABI version: bump when a signature changes; the loader refuses a mismatch. */
-HLG_API int hlg_abi_version(void) { return 5; }
+HLG_API int hlg_abi_version(void) { return 6; }
 
 /* Vector width this build was compiled for (4, 8 or 16 float lanes). */
 HLG_API int hlg_lanes(void) { return W; }
