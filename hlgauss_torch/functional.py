@@ -191,19 +191,7 @@ def _no_autocast(device_type: str) -> contextlib.AbstractContextManager[Any]:
     return contextlib.nullcontext()
 
 
-def _may_overwrite_saved() -> bool:
-    """Whether the running backward may reuse saved buffers in place.
-
-    Only when autograd will not run through this graph again (no ``retain_graph=True``, as
-    ``gradcheck`` and repeated ``autograd.grad`` calls use). Reads a private autograd query;
-    if it is unavailable, or while tracing for ``torch.compile``, the safe answer is no.
-    """
-    if torch.compiler.is_compiling():
-        return False
-    try:
-        return not torch._C._autograd._get_current_graph_task_keep_graph()
-    except (AttributeError, RuntimeError):  # pragma: no cover - other torch versions
-        return False
+_may_overwrite_saved = _native.may_overwrite_saved
 
 
 class _WindowCrossEntropy(torch.autograd.Function):

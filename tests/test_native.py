@@ -360,3 +360,29 @@ def test_c51_projection_matches_the_torch_path(dtype: torch.dtype) -> None:
     r_nan[0] = float("nan")
     out = F.categorical_projection(q, r_nan, 0.99, dones, z)
     assert torch.isnan(out[0]).any() and torch.isfinite(out[1:]).all()
+
+
+@pytest.mark.parametrize("reduction", ["mean", "none"])
+def test_upstream_gradients_and_reuse_of_the_forward_gradient(reduction: str) -> None:
+    # The fused path computes the gradient for g = 1 in the forward; the backward scales it.
+    loss = HLGaussLoss(-5.0, 5.0, 51, reduction=reduction)
+    n = F.NATIVE_MIN_LOGITS // 51 + 3
+    g = torch.Generator().manual_seed(1)
+    logits = torch.randn(n, 51, generator=g)
+    y = 4 * torch.randn(n, generator=g)
+    upstream = torch.rand(n, generator=g) if reduction == "none" else torch.tensor(0.3)
+
+    def grads(enabled: bool) -> list[torch.Tensor]:
+        previous = native.set_enabled(enabled)
+        try:
+            x = logits.clone().requires_grad_()
+            out = loss(x, y)
+            first = torch.autograd.grad(out, x, upstream, retain_graph=True)[0]
+            second = torch.autograd.grad(out, x, upstream, retain_graph=True)[0]
+            last = torch.autograd.grad(out, x, upstream)[0]  # frees the graph: no copy
+            return [first, second, last]
+        finally:
+            native.set_enabled(previous)
+
+    for got, ref in zip(grads(True), grads(False)):
+        torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-8)

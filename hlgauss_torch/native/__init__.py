@@ -31,7 +31,7 @@ from torch import Tensor
 
 __all__ = ["available", "info", "set_enabled"]
 
-_ABI_VERSION = 6
+_ABI_VERSION = 7
 _DIR = Path(__file__).resolve().parent
 #: Logits (rows x bins) from which the kernels split rows over ``torch.get_num_threads()``
 #: threads. Each call starts its threads (about 50 us each on the development VM), so below
@@ -43,7 +43,7 @@ _I64 = ctypes.c_int64
 _INT = ctypes.c_int
 _F64 = ctypes.c_double
 # pointers, sizes, then the target's kind, row factors and scale (see kernels.c)
-_FWD_ARGS = [_P, _I64, _I64, _P, _P, _I64, _INT, _P, _F64, _P, _P, _INT]
+_FWD_ARGS = [_P, _I64, _I64, _P, _P, _I64, _INT, _P, _F64, _P, _P, _P, _INT]
 _BWD_ARGS = [_P, _I64, _I64, _P, _P, _I64, _INT, _P, _F64, _P, _P, _I64, _P, _INT]
 _EDGES_ARGS = [_P, _I64, _P, _I64, _I64, _F64, _INT, _F64, _F64, _P, _P]
 _DENSE_ARGS = [_P, _I64, _P, _I64, _I64, _F64, _INT, _F64, _F64, _P, _F64, _P]
@@ -188,6 +188,21 @@ def _dense(t: Tensor, dtype: torch.dtype) -> Tensor:
     return t if t.is_contiguous() else t.contiguous()
 
 
+def may_overwrite_saved() -> bool:
+    """Whether the running backward may reuse saved buffers in place.
+
+    Only when autograd will not run through this graph again (no ``retain_graph=True``, as
+    ``gradcheck`` and repeated ``autograd.grad`` calls use). Reads a private autograd query;
+    if it is unavailable, or while tracing for ``torch.compile``, the safe answer is no.
+    """
+    if torch.compiler.is_compiling():
+        return False
+    try:
+        return not torch._C._autograd._get_current_graph_task_keep_graph()
+    except (AttributeError, RuntimeError):  # pragma: no cover - other torch versions
+        return False
+
+
 class _NativeCrossEntropy(torch.autograd.Function):
     """``sum_{n,j} nw[n, j] log_softmax(l_n)[start_n + j]`` (or one value per row), in C.
 
@@ -196,9 +211,13 @@ class _NativeCrossEntropy(torch.autograd.Function):
     ``k = K``). ``tgt`` holds ``nw`` itself (``kind`` 0) or, for the clipped HL-Gauss target,
     ``erf`` of the window's standardised edges, ``(N, k + 1)``, with the row factors ``rows
     (N,)`` or ``scale`` (``kind`` 1; see ``kernels.c``). The gradient is
-    ``g_n (nw_n - W_n softmax(l_n))`` with ``W_n = sum_j nw[n, j]``. Saves the logits (no copy),
-    the target and two numbers per row (max, log of the shifted sum), so a retained graph can
-    be differentiated again.
+    ``g_n (nw_n - W_n softmax(l_n))`` with ``W_n = sum_j nw[n, j]``.
+
+    When the logits need a gradient, the forward computes it for ``g = 1`` in the same pass
+    over each row (the row is read from memory once, not once per direction) and the backward
+    only scales it by ``g`` (nothing to do for the usual ``loss.backward()``). The gradient is
+    then the only ``(N, K)`` buffer; besides it, two numbers per row are kept. Unless the graph
+    is retained, the backward hands that buffer over instead of copying it.
     """
 
     @staticmethod
@@ -215,6 +234,7 @@ class _NativeCrossEntropy(torch.autograd.Function):
         n, num_bins = logits.shape
         stats = torch.empty(n, 2, dtype=logits.dtype)  # row max and log of the shifted sum
         out = torch.empty(n, dtype=logits.dtype) if per_row else None
+        grad = torch.empty_like(logits) if ctx.needs_input_grad[0] else None
         total = _KERNELS[logits.dtype][0](
             logits.data_ptr(),
             n,
@@ -227,10 +247,10 @@ class _NativeCrossEntropy(torch.autograd.Function):
             scale,
             stats.data_ptr(),
             _ptr(out),
+            _ptr(grad),
             _threads(logits.numel()),
         )
-        ctx.save_for_backward(logits, start, tgt, rows, stats)
-        ctx.kind, ctx.scale, ctx.per_row = kind, scale, per_row
+        ctx.grad, ctx.per_row = grad, per_row
         if out is not None:
             return out
         return torch.full((), total, dtype=logits.dtype)
@@ -240,27 +260,17 @@ class _NativeCrossEntropy(torch.autograd.Function):
     def backward(  # type: ignore[override]
         ctx: Any, g: Tensor
     ) -> tuple[Tensor, None, None, None, None, None, None]:
-        logits, start, tgt, rows, stats = ctx.saved_tensors
-        n, num_bins = logits.shape
-        g = g.to(logits.dtype).contiguous()
-        grad = torch.empty_like(logits, memory_format=torch.contiguous_format)
-        _KERNELS[logits.dtype][1](
-            logits.data_ptr(),
-            n,
-            num_bins,
-            _ptr(start),
-            tgt.data_ptr(),
-            tgt.shape[1] - (ctx.kind == _TARGET_ERF),
-            ctx.kind,
-            _ptr(rows),
-            ctx.scale,
-            stats.data_ptr(),
-            g.data_ptr(),
-            int(ctx.per_row),
-            grad.data_ptr(),
-            _threads(logits.numel()),
-        )
-        return grad, None, None, None, None, None, None
+        grad: Tensor = ctx.grad
+        if grad is None:  # pragma: no cover - autograd asks only for inputs that need it
+            raise RuntimeError("the native cross-entropy was called without a gradient buffer")
+        g = g.to(grad.dtype)
+        factor = g.unsqueeze(-1) if ctx.per_row else g
+        if may_overwrite_saved():  # hand the buffer over (no copy): the graph is not reused
+            ctx.grad = None
+            if ctx.per_row or float(g) != 1.0:
+                grad.mul_(factor)
+            return grad, None, None, None, None, None, None
+        return grad * factor, None, None, None, None, None, None
 
 
 def cross_entropy(logits: Tensor, start: Tensor | None, nw: Tensor, per_row: bool) -> Tensor:

@@ -168,6 +168,59 @@ HLG_INLINE float lse_row_f32(const float *l, int64_t K, float *max_out) {
     return logf(hsum(s));
 }
 
+/* lse_row_f32 that also stores e_j = exp(l_j - m) into d (the forward's gradient pass then
+ * only scales it: one exp per entry instead of two) */
+HLG_INLINE float lse_store_row_f32(const float *l, int64_t K, float *max_out, float *sum_out,
+                                   float *d) {
+    if (K < W) {
+        float m = l[0];
+        for (int64_t j = 1; j < K; ++j) m = l[j] > m ? l[j] : m;
+        float s = 0;
+        for (int64_t j = 0; j < K; ++j) s += (d[j] = expf(l[j] - m));
+        *max_out = m;
+        *sum_out = s;
+        return logf(s);
+    }
+    const int64_t full = K / W * W, r = K - full;
+    vf m = vload(l);
+    for (int64_t j = W; j < full; j += W) m = vmax(m, vload(l + j));
+    if (r) m = vmax(m, vload(l + K - W));
+    const float mx = hmax(m);
+    const vf M = vsplat(mx);
+    vf s = vsplat(0.0f);
+    for (int64_t j = 0; j < full; j += W) {
+        const vf e = vexp(vload(l + j) - M);
+        memcpy(d + j, &e, sizeof e);
+        s += e;
+    }
+    if (r) {
+        const vf e = vexp(vload(l + K - W) - M);
+        memcpy(d + K - W, &e, sizeof e);
+        s += vsel(tail_mask(r), e, vsplat(0.0f));
+    }
+    *max_out = mx;
+    *sum_out = hsum(s);
+    return logf(*sum_out);
+}
+
+HLG_INLINE void scale_row_f32(float *d, int64_t K, float c) {
+    if (K < W) {
+        for (int64_t j = 0; j < K; ++j) d[j] *= c;
+        return;
+    }
+    const int64_t full = K / W * W, r = K - full;
+    const vf C = vsplat(c);
+    vf last = vload(d + K - W); /* before the loop rescales its overlap with the last vector */
+    for (int64_t j = 0; j < full; j += W) {
+        const vf v = vload(d + j) * C;
+        memcpy(d + j, &v, sizeof v);
+    }
+    if (r) {
+        last = vsel(tail_mask(r), last * C, vload(d + K - W)); /* new lanes only */
+        memcpy(d + K - W, &last, sizeof last);
+    }
+}
+
 HLG_INLINE void grad_row_f32(const float *l, int64_t K, float m, float logs, float c, float *d) {
     if (K < W) {
         for (int64_t j = 0; j < K; ++j) d[j] = c * expf((l[j] - m) - logs);
@@ -195,6 +248,21 @@ HLG_INLINE double lse_row_f64(const double *l, int64_t K, double *max_out) {
     for (int64_t j = 0; j < K; ++j) s += exp(l[j] - m);
     *max_out = m;
     return log(s);
+}
+
+HLG_INLINE double lse_store_row_f64(const double *l, int64_t K, double *max_out,
+                                    double *sum_out, double *d) {
+    double m = l[0];
+    for (int64_t j = 1; j < K; ++j) m = l[j] > m ? l[j] : m;
+    double s = 0;
+    for (int64_t j = 0; j < K; ++j) s += (d[j] = exp(l[j] - m));
+    *max_out = m;
+    *sum_out = s;
+    return log(s);
+}
+
+HLG_INLINE void scale_row_f64(double *d, int64_t K, double c) {
+    for (int64_t j = 0; j < K; ++j) d[j] *= c;
 }
 
 HLG_INLINE void grad_row_f64(const double *l, int64_t K, double m, double logs, double c,
@@ -277,6 +345,20 @@ HLG_WINDOW_DOT(double, f64)
         return a->tgt + n * (a->k + (a->kind == HLG_TARGET_ERF));                              \
     }                                                                                          \
                                                                                                \
+    /* row n of the gradient, g_n (nw_n - W_n softmax(l_n)), from the saved statistics */      \
+    HLG_INLINE void grad_of_row_##SUF(const job_##SUF *a, int64_t n, T g) {                    \
+        const int64_t K = a->K, k = a->k;                                                      \
+        const T *l = a->logits + n * K;                                                        \
+        const T *t = row_target_##SUF(a, n);                                                   \
+        const T f = row_factor_##SUF(a, n);                                                    \
+        T *d = a->grad + n * K;                                                                \
+        T wsum = 0;                                                                            \
+        for (int64_t j = 0; j < k; ++j) wsum += weight_##SUF(a, t, f, j);                      \
+        grad_row_##SUF(l, K, a->stats[2 * n], a->stats[2 * n + 1], -g * wsum, d);              \
+        T *dw = d + (a->start ? a->start[n] : 0);                                              \
+        for (int64_t j = 0; j < k; ++j) dw[j] += g * weight_##SUF(a, t, f, j);                 \
+    }                                                                                          \
+                                                                                               \
     static void *fwd_job_##SUF(void *arg) {                                                    \
         job_##SUF *a = (job_##SUF *)arg;                                                       \
         const int64_t K = a->K, k = a->k;                                                      \
@@ -285,14 +367,24 @@ HLG_WINDOW_DOT(double, f64)
             const T *l = a->logits + n * K;                                                    \
             const T *t = row_target_##SUF(a, n);                                               \
             const T *lw = l + (a->start ? a->start[n] : 0);                                    \
-            T m;                                                                               \
-            const T logs = lse_row_##SUF(l, K, &m);                                            \
+            T m, sum = 0;                                                                      \
+            T *d = a->grad ? a->grad + n * K : NULL;                                           \
+            const T logs =                                                                     \
+                d ? lse_store_row_##SUF(l, K, &m, &sum, d) : lse_row_##SUF(l, K, &m);          \
             const T v = a->kind == HLG_TARGET_WEIGHTS                                          \
                             ? window_dot_##SUF(t, lw, k, m, logs)                              \
                             : erf_window_dot_##SUF(t, row_factor_##SUF(a, n), lw, k, m, logs); \
             a->stats[2 * n] = m;                                                               \
             a->stats[2 * n + 1] = logs;                                                        \
             if (a->rows) a->rows[n] = v;                                                       \
+            if (d) { /* the gradient for g = 1: d holds exp(l - m), the row is in cache */     \
+                const T f = row_factor_##SUF(a, n);                                            \
+                T wsum = 0;                                                                    \
+                for (int64_t j = 0; j < k; ++j) wsum += weight_##SUF(a, t, f, j);              \
+                scale_row_##SUF(d, K, -wsum / sum); /* softmax = e / sum */                    \
+                T *dw = d + (a->start ? a->start[n] : 0);                                      \
+                for (int64_t j = 0; j < k; ++j) dw[j] += weight_##SUF(a, t, f, j);             \
+            }                                                                                  \
             total += (double)v;                                                                \
         }                                                                                      \
         a->total = total;                                                                      \
@@ -301,19 +393,8 @@ HLG_WINDOW_DOT(double, f64)
                                                                                                \
     static void *bwd_job_##SUF(void *arg) {                                                    \
         job_##SUF *a = (job_##SUF *)arg;                                                       \
-        const int64_t K = a->K, k = a->k;                                                      \
-        for (int64_t n = a->r0; n < a->r1; ++n) {                                              \
-            const T *l = a->logits + n * K;                                                    \
-            const T *t = row_target_##SUF(a, n);                                               \
-            const T f = row_factor_##SUF(a, n);                                                \
-            T *d = a->grad + n * K;                                                            \
-            const T g = a->g_per_row ? a->g[n] : a->g[0];                                      \
-            T wsum = 0;                                                                        \
-            for (int64_t j = 0; j < k; ++j) wsum += weight_##SUF(a, t, f, j);                  \
-            grad_row_##SUF(l, K, a->stats[2 * n], a->stats[2 * n + 1], -g * wsum, d);          \
-            T *dw = d + (a->start ? a->start[n] : 0);                                          \
-            for (int64_t j = 0; j < k; ++j) dw[j] += g * weight_##SUF(a, t, f, j);             \
-        }                                                                                      \
+        for (int64_t n = a->r0; n < a->r1; ++n)                                                \
+            grad_of_row_##SUF(a, n, a->g_per_row ? a->g[n] : a->g[0]);                         \
         a->total = 0.0;                                                                        \
         return NULL;                                                                           \
     }                                                                                          \
@@ -348,13 +429,15 @@ HLG_WINDOW_DOT(double, f64)
         return total;                                                                          \
     }                                                                                          \
                                                                                                \
-    /* Returns the sum of the rows' values; with `rows`, also writes each row's value. */       \
+    /* Returns the sum of the rows' values; with `rows`, also writes each row's value; with   \
+     * `grad`, also the gradient for an upstream gradient of 1, in the same pass (each row is  \
+     * read from memory once instead of once per direction). */                               \
     HLG_API double hlg_ce_forward_##SUF(const T *logits, int64_t n, int64_t K,                 \
                                         const int64_t *start, const T *tgt, int64_t k,         \
                                         int kind, const T *rowf, double scale, T *stats,       \
-                                        T *rows, int nthreads) {                               \
+                                        T *rows, T *grad, int nthreads) {                      \
         job_##SUF a = {logits, K,    start, tgt,  k, kind, rowf, (T)scale,                     \
-                       stats,  rows, NULL,  0,    NULL, 0, n, 0.0};                            \
+                       stats,  rows, NULL,  0,    grad, 0, n, 0.0};                            \
         return run_##SUF(fwd_job_##SUF, &a, n, nthreads);                                      \
     }                                                                                          \
                                                                                                \
@@ -541,7 +624,7 @@ HLG_ROW_KERNELS(float, f32, erff)
 HLG_ROW_KERNELS(double, f64, erf)
 
 /* ABI version: bump when a signature changes; the loader refuses a mismatch. */
-HLG_API int hlg_abi_version(void) { return 6; }
+HLG_API int hlg_abi_version(void) { return 7; }
 
 /* Vector width this build was compiled for (4, 8 or 16 float lanes). */
 HLG_API int hlg_lanes(void) { return W; }
