@@ -297,7 +297,7 @@ def test_hl_gauss_target_kernels_match_the_torch_path(name: str, dtype: torch.dt
     # the window form: the same masses, found from the standardised edges
     x = torch.empty(y.numel(), window + 1, dtype=dtype)
     start = torch.empty(y.numel(), dtype=torch.int64)
-    edges_kernel = native._KERNELS[dtype][2]
+    edges_kernel = native._KERNELS[dtype]["gauss_edges"]
     lo, width = uniform or (0.0, 1.0)
     nans = edges_kernel(
         y.data_ptr(), y.numel(), edges.contiguous().data_ptr(), k, window,
@@ -386,3 +386,32 @@ def test_upstream_gradients_and_reuse_of_the_forward_gradient(reduction: str) ->
 
     for got, ref in zip(grads(True), grads(False)):
         torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-8)
+
+
+def test_every_built_variant_matches_the_reference() -> None:
+    # The loader runs only the best build the CPU supports; run the others here directly, so a
+    # baseline (SSE2) or AVX2 build that a user's older CPU would load is tested too.
+    import ctypes
+    from pathlib import Path
+
+    folder = Path(native.__file__).parent
+    base = ctypes.CDLL(str(folder / "_kernels_base.so"))
+    level = int(base.hlg_cpu_level())
+    need = {"base": 0, "v3": 3, "v4": 4}
+    variants = [p for p in sorted(folder.glob("_kernels_*.so")) if level >= need[p.stem[9:]]]
+    assert variants
+    logits, start, nw = _inputs(70, 101, 11, torch.float32, seed=9)
+    ref = _ref(logits, start, nw, per_row=True)
+    x64 = logits.double().requires_grad_()
+    (ref_grad,) = torch.autograd.grad(_ref(x64, start, nw, per_row=True).sum(), x64)
+    for path in variants:
+        lib = ctypes.CDLL(str(path))
+        fwd = lib.hlg_ce_forward_f32
+        fwd.restype, fwd.argtypes = ctypes.c_double, native._FWD_ARGS
+        stats, rows, grad = torch.empty(70, 2), torch.empty(70), torch.empty(70, 101)
+        fwd(
+            logits.data_ptr(), 70, 101, start.data_ptr(), nw.data_ptr(), 11, 0, None, 1.0,
+            stats.data_ptr(), rows.data_ptr(), grad.data_ptr(), 1,
+        )  # fmt: skip
+        torch.testing.assert_close(rows.double(), ref, rtol=2e-6, atol=1e-5, msg=path.name)
+        torch.testing.assert_close(grad.double(), ref_grad, rtol=1e-6, atol=1e-7, msg=path.name)

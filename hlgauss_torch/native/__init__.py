@@ -1,17 +1,26 @@
-"""Optional native CPU kernels for the fused cross-entropy (issue 4).
+"""Optional native CPU kernels for the losses (issue 4).
 
-The losses' last step, ``CE_n = -sum_j p_nj log_softmax(l_n)_j`` with a target given in a
-window of bins (HL-Gauss, Two-Hot) or dense (C51, small batches), runs as one C kernel per
-direction on CPU float32/float64 tensors: the forward stores two numbers per row, the
-backward writes ``g_n (W_n softmax(l_n) - p_n)`` straight into the gradient. Compared with the
-pure-PyTorch path this saves the ``(N, K)`` log-probability buffer and several passes over the
-logits. Results agree with it to float32 rounding (the tests compare both paths).
+On CPU float32/float64 tensors the losses' target constructions and their cross-entropy
+``CE_n = -sum_j p_nj log_softmax(l_n)_j`` run in small C kernels:
 
-The kernels are compiled at install time (``hatch_build.py``) and loaded with ``ctypes``; when
-they are missing (no C compiler at install, an unsupported platform) or disabled with the
-environment variable ``HLGAUSS_NATIVE=0``, every loss uses the pure-PyTorch path. The native
-path is never used on other devices, for other dtypes, under ``torch.compile`` tracing or under
-``torch.func`` transforms. :func:`info` says which path is active and why.
+* HL-Gauss (clipped) and Two-Hot targets are built per row, counting NaN targets on the way
+  (so the default NaN check costs no extra pass); C51's projection walks the atoms once per
+  row.
+* Below ``functional.NATIVE_MIN_LOGITS`` the cross-entropy then runs through PyTorch's own
+  ``log_softmax`` autograd, which costs less than any custom autograd function at that size.
+* From there one kernel reads each row once: the max, the exponentials (kept in the gradient
+  buffer), the loss and, when the logits need a gradient, ``softmax(l_n) - p_n`` for an
+  upstream gradient of 1; the backward only scales it. The gradient is the only ``(N, K)``
+  buffer, and two numbers per row are kept.
+
+Results agree with the pure-PyTorch path to float32 rounding (the test suite runs the loss
+tests on both paths against the same float64 references). The kernels are compiled at install
+time (``hatch_build.py``, once per x86-64 level) and loaded with ``ctypes``; when they are
+missing (no C compiler at install, an unsupported platform) or disabled with the environment
+variable ``HLGAUSS_NATIVE=0`` or :func:`set_enabled`, every loss uses the pure-PyTorch path.
+They are never used on other devices, for other dtypes, under ``torch.compile`` tracing or
+under ``torch.func`` transforms. Rows are split over threads only from
+:data:`PARALLEL_MIN_LOGITS` logits. :func:`info` says which path is active and why.
 
 Examples:
     >>> from hlgauss_torch import native
@@ -31,7 +40,7 @@ from torch import Tensor
 
 __all__ = ["available", "info", "set_enabled"]
 
-_ABI_VERSION = 7
+_ABI_VERSION = 8
 _DIR = Path(__file__).resolve().parent
 #: Logits (rows x bins) from which the kernels split rows over ``torch.get_num_threads()``
 #: threads. Each call starts its threads (about 50 us each on the development VM), so below
@@ -44,7 +53,6 @@ _INT = ctypes.c_int
 _F64 = ctypes.c_double
 # pointers, sizes, then the target's kind, row factors and scale (see kernels.c)
 _FWD_ARGS = [_P, _I64, _I64, _P, _P, _I64, _INT, _P, _F64, _P, _P, _P, _INT]
-_BWD_ARGS = [_P, _I64, _I64, _P, _P, _I64, _INT, _P, _F64, _P, _P, _I64, _P, _INT]
 _EDGES_ARGS = [_P, _I64, _P, _I64, _I64, _F64, _INT, _F64, _F64, _P, _P]
 _DENSE_ARGS = [_P, _I64, _P, _I64, _I64, _F64, _INT, _F64, _F64, _P, _F64, _P]
 _TWO_HOT_ARGS = [_P, _I64, _P, _I64, _INT, _F64, _F64, _P, _F64, _P, _P, _P]
@@ -80,8 +88,6 @@ def _load() -> tuple[Any, dict[str, Any]]:
         for suffix in ("f32", "f64"):
             fwd = getattr(lib, f"hlg_ce_forward_{suffix}")
             fwd.restype, fwd.argtypes = _F64, _FWD_ARGS
-            bwd = getattr(lib, f"hlg_ce_backward_{suffix}")
-            bwd.restype, bwd.argtypes = None, _BWD_ARGS
             edges = getattr(lib, f"hlg_gauss_edges_{suffix}")
             edges.restype, edges.argtypes = _I64, _EDGES_ARGS
             dense = getattr(lib, f"hlg_gauss_dense_{suffix}")
@@ -98,24 +104,14 @@ def _load() -> tuple[Any, dict[str, Any]]:
 
 
 _LIB, _STATE = _load()
-_KERNELS = (
+#: per dtype, the entry points by name (see kernels.c)
+_KERNELS: dict[torch.dtype, dict[str, Any]] = (
     {
-        torch.float32: (
-            _LIB.hlg_ce_forward_f32,
-            _LIB.hlg_ce_backward_f32,
-            _LIB.hlg_gauss_edges_f32,
-            _LIB.hlg_gauss_dense_f32,
-            _LIB.hlg_two_hot_f32,
-            _LIB.hlg_c51_project_f32,
-        ),
-        torch.float64: (
-            _LIB.hlg_ce_forward_f64,
-            _LIB.hlg_ce_backward_f64,
-            _LIB.hlg_gauss_edges_f64,
-            _LIB.hlg_gauss_dense_f64,
-            _LIB.hlg_two_hot_f64,
-            _LIB.hlg_c51_project_f64,
-        ),
+        dtype: {
+            name: getattr(_LIB, f"hlg_{name}_{suffix}")
+            for name in ("ce_forward", "gauss_edges", "gauss_dense", "two_hot", "c51_project")
+        }
+        for dtype, suffix in ((torch.float32, "f32"), (torch.float64, "f64"))
     }
     if _LIB is not None
     else {}
@@ -235,7 +231,7 @@ class _NativeCrossEntropy(torch.autograd.Function):
         stats = torch.empty(n, 2, dtype=logits.dtype)  # row max and log of the shifted sum
         out = torch.empty(n, dtype=logits.dtype) if per_row else None
         grad = torch.empty_like(logits) if ctx.needs_input_grad[0] else None
-        total = _KERNELS[logits.dtype][0](
+        total = _KERNELS[logits.dtype]["ce_forward"](
             logits.data_ptr(),
             n,
             num_bins,
@@ -330,7 +326,7 @@ def hl_gauss_cross_entropy(
     x = torch.empty(n, window + 1, dtype=dtype)
     start = torch.empty(n, dtype=torch.int64) if window < num_bins else None
     lo, width = uniform if uniform is not None else (0.0, 1.0)
-    nans = _KERNELS[dtype][2](
+    nans = _KERNELS[dtype]["gauss_edges"](
         y.data_ptr(),
         n,
         e.data_ptr(),
@@ -378,7 +374,7 @@ def hl_gauss_dense_weights(
     lo, width = uniform if uniform is not None else (0.0, 1.0)
     if rows is not None:
         rows = _dense(rows, dtype)
-    nans = _KERNELS[dtype][3](
+    nans = _KERNELS[dtype]["gauss_dense"](
         y.data_ptr(),
         n,
         e.data_ptr(),
@@ -419,7 +415,7 @@ def two_hot_weights(
     z0, spacing = uniform if uniform is not None else (0.0, 1.0)
     if rows is not None:
         rows = _dense(rows, dtype)
-    nans = _KERNELS[dtype][4](
+    nans = _KERNELS[dtype]["two_hot"](
         y.data_ptr(),
         n,
         z.data_ptr(),
@@ -449,7 +445,7 @@ def categorical_projection(
     z, g = _dense(locations, dtype), _dense(discounts, dtype)
     n, num_bins = q.shape
     out = torch.empty_like(q)
-    _KERNELS[dtype][5](
+    _KERNELS[dtype]["c51_project"](
         q.data_ptr(),
         n,
         num_bins,

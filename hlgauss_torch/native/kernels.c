@@ -6,9 +6,12 @@
  * starting at s_n (k = K and s_n = 0 for a dense target). Its gradient is
  *     dCE_n / dl_n[i] = nw[n, i - s_n] - W_n softmax(l_n)[i],   W_n = sum_j nw[n, j].
  *
- * The forward brings each row into cache once (max, sum of exponentials, the window) and stores
- * two numbers per row (max m, log s of the shifted sum); the backward reads the row once more and writes the gradient.
- * Nothing of size N x K is allocated besides the gradient. GNU C (vector extensions) with no
+ * The forward reads each row from memory once: max, exponentials, the window, and stores two
+ * numbers per row (max m, log s of the shifted sum). Given a gradient buffer it also writes
+ * the gradient for an upstream gradient of 1 while the row is in cache (the exponentials are
+ * stored and rescaled), so no backward pass over the logits is needed. Nothing of size N x K
+ * is allocated besides the gradient. The target kernels below
+ * build HL-Gauss, Two-Hot and C51 targets per row. GNU C (vector extensions) with no
  * dependency on torch: the Python side passes data pointers through ctypes, so one build works
  * with any torch version.
  *
@@ -221,23 +224,6 @@ HLG_INLINE void scale_row_f32(float *d, int64_t K, float c) {
     }
 }
 
-HLG_INLINE void grad_row_f32(const float *l, int64_t K, float m, float logs, float c, float *d) {
-    if (K < W) {
-        for (int64_t j = 0; j < K; ++j) d[j] = c * expf((l[j] - m) - logs);
-        return;
-    }
-    const vf M = vsplat(m), LS = vsplat(logs), C = vsplat(c);
-    const int64_t full = K / W * W;
-    for (int64_t j = 0; j < full; j += W) {
-        vf v = C * vexp((vload(l + j) - M) - LS);
-        memcpy(d + j, &v, sizeof v);
-    }
-    if (K > full) {
-        vf v = C * vexp((vload(l + K - W) - M) - LS);
-        memcpy(d + K - W, &v, sizeof v);
-    }
-}
-
 /* float64 (gradcheck, float64 losses): scalar libm, exact to the last bit that matters. */
 HLG_INLINE double lse_row_f64(const double *l, int64_t K, double *max_out) {
     /* NaN fails every comparison and exp(NaN - m) makes the sum NaN; an inf max gives
@@ -263,11 +249,6 @@ HLG_INLINE double lse_store_row_f64(const double *l, int64_t K, double *max_out,
 
 HLG_INLINE void scale_row_f64(double *d, int64_t K, double c) {
     for (int64_t j = 0; j < K; ++j) d[j] *= c;
-}
-
-HLG_INLINE void grad_row_f64(const double *l, int64_t K, double m, double logs, double c,
-                             double *d) {
-    for (int64_t j = 0; j < K; ++j) d[j] = c * exp((l[j] - m) - logs);
 }
 
 /* ------------------------------------------------------------------------------------------ */
@@ -325,8 +306,6 @@ HLG_WINDOW_DOT(double, f64)
         T scale;                                                                               \
         T *stats; /* (n, 2): row max, log of the shifted sum */                                \
         T *rows;                                                                               \
-        const T *g;                                                                            \
-        int64_t g_per_row;                                                                     \
         T *grad;                                                                               \
         int64_t r0, r1;                                                                        \
         double total;                                                                          \
@@ -343,20 +322,6 @@ HLG_WINDOW_DOT(double, f64)
     }                                                                                          \
     HLG_INLINE const T *row_target_##SUF(const job_##SUF *a, int64_t n) {                      \
         return a->tgt + n * (a->k + (a->kind == HLG_TARGET_ERF));                              \
-    }                                                                                          \
-                                                                                               \
-    /* row n of the gradient, g_n (nw_n - W_n softmax(l_n)), from the saved statistics */      \
-    HLG_INLINE void grad_of_row_##SUF(const job_##SUF *a, int64_t n, T g) {                    \
-        const int64_t K = a->K, k = a->k;                                                      \
-        const T *l = a->logits + n * K;                                                        \
-        const T *t = row_target_##SUF(a, n);                                                   \
-        const T f = row_factor_##SUF(a, n);                                                    \
-        T *d = a->grad + n * K;                                                                \
-        T wsum = 0;                                                                            \
-        for (int64_t j = 0; j < k; ++j) wsum += weight_##SUF(a, t, f, j);                      \
-        grad_row_##SUF(l, K, a->stats[2 * n], a->stats[2 * n + 1], -g * wsum, d);              \
-        T *dw = d + (a->start ? a->start[n] : 0);                                              \
-        for (int64_t j = 0; j < k; ++j) dw[j] += g * weight_##SUF(a, t, f, j);                 \
     }                                                                                          \
                                                                                                \
     static void *fwd_job_##SUF(void *arg) {                                                    \
@@ -388,14 +353,6 @@ HLG_WINDOW_DOT(double, f64)
             total += (double)v;                                                                \
         }                                                                                      \
         a->total = total;                                                                      \
-        return NULL;                                                                           \
-    }                                                                                          \
-                                                                                               \
-    static void *bwd_job_##SUF(void *arg) {                                                    \
-        job_##SUF *a = (job_##SUF *)arg;                                                       \
-        for (int64_t n = a->r0; n < a->r1; ++n)                                                \
-            grad_of_row_##SUF(a, n, a->g_per_row ? a->g[n] : a->g[0]);                         \
-        a->total = 0.0;                                                                        \
         return NULL;                                                                           \
     }                                                                                          \
                                                                                                \
@@ -436,20 +393,9 @@ HLG_WINDOW_DOT(double, f64)
                                         const int64_t *start, const T *tgt, int64_t k,         \
                                         int kind, const T *rowf, double scale, T *stats,       \
                                         T *rows, T *grad, int nthreads) {                      \
-        job_##SUF a = {logits, K,    start, tgt,  k, kind, rowf, (T)scale,                     \
-                       stats,  rows, NULL,  0,    grad, 0, n, 0.0};                            \
+        job_##SUF a = {logits, K, start, tgt, k, kind, rowf, (T)scale,                         \
+                       stats,  rows, grad, 0, n, 0.0};                                         \
         return run_##SUF(fwd_job_##SUF, &a, n, nthreads);                                      \
-    }                                                                                          \
-                                                                                               \
-    /* Writes grad = g_n (nw_n - W_n softmax(l_n)). */                                         \
-    HLG_API void hlg_ce_backward_##SUF(const T *logits, int64_t n, int64_t K,                \
-                                         const int64_t *start, const T *tgt, int64_t k,        \
-                                         int kind, const T *rowf, double scale,                \
-                                         const T *stats, const T *g, int64_t g_per_row,        \
-                                         T *grad, int nthreads) {                              \
-        job_##SUF a = {logits, K,    start, tgt, k,         kind, rowf, (T)scale,              \
-                       (T *)stats, NULL, g,     g_per_row, grad, 0,    n,    0.0};             \
-        run_##SUF(bwd_job_##SUF, &a, n, nthreads);                                             \
     }                                                                                          \
                                                                                                \
     /* Target y clamped into [edges[0], edges[K]] (NaN stays NaN) and the first bin of its    \
@@ -624,7 +570,7 @@ HLG_ROW_KERNELS(float, f32, erff)
 HLG_ROW_KERNELS(double, f64, erf)
 
 /* ABI version: bump when a signature changes; the loader refuses a mismatch. */
-HLG_API int hlg_abi_version(void) { return 7; }
+HLG_API int hlg_abi_version(void) { return 8; }
 
 /* Vector width this build was compiled for (4, 8 or 16 float lanes). */
 HLG_API int hlg_lanes(void) { return W; }
