@@ -49,8 +49,10 @@ _REDUCTIONS = ("none", "mean", "sum")
 _OUT_OF_RANGE = ("clip", "truncate")
 _NAN_POLICIES = ("raise", "ignore")
 _INV_SQRT2 = 1.0 / math.sqrt(2.0)
-# Standardised distance beyond which Gaussian bin masses are below float32 resolution.
+# Standardised distance beyond which Gaussian bin masses are below the dtype's resolution
+# (float32: 2e-9 of the mass beyond 6 sigma; float64: 2e-19 beyond 9 sigma).
 _WINDOW_SIGMAS = 6.0
+_WINDOW_SIGMAS_F64 = 9.0
 
 
 # --------------------------------------------------------------------------------------------
@@ -371,8 +373,11 @@ def _gauss_bin_log_masses(x: Tensor) -> Tensor:
     return torch.where(same_side, one_side, straddle)
 
 
-def _window_size(sigma: float, min_width: float, num_bins: int) -> int:
-    half = math.ceil(_WINDOW_SIGMAS * sigma / min_width)
+def _window_size(
+    sigma: float, min_width: float, num_bins: int, dtype: torch.dtype = torch.float32
+) -> int:
+    sigmas = _WINDOW_SIGMAS_F64 if dtype == torch.float64 else _WINDOW_SIGMAS
+    half = math.ceil(sigmas * sigma / min_width)
     return min(2 * half + 1, num_bins)
 
 
@@ -563,7 +568,8 @@ def hl_gauss_loss(
         nan_policy: ``"raise"`` (default): a NaN target raises ``ValueError`` (checked in eager
             mode only). ``"ignore"``: NaN targets are masked out.
         validate_args: ``False`` skips the NaN check (which costs a device sync).
-        window: Bins computed per target (default: enough for 6 sigma on each side).
+        window: Bins computed per target (default: enough for 6 sigma on each side, the
+            float32 resolution; float64 always gets at least 9 sigma).
         min_width: Narrowest bin width (default: computed from ``edges``).
         uniform: ``(edges[0], bin_width)`` as Python numbers if ``edges`` are uniform (a
             faster path with fewer device ops; the modules pass it).
@@ -601,6 +607,8 @@ def hl_gauss_loss(
             min_width = uniform[1] if uniform is not None else _min_width(edges)
         if window is None:
             window = _window_size(sigma, min_width, num_bins)
+        if dtype == torch.float64:  # float64 resolves the mass out to 9 sigma
+            window = max(window, _window_size(sigma, min_width, num_bins, dtype))
         if flat.numel() <= DENSE_MAX_LOGITS and not fused:
             window = num_bins
         if fused:

@@ -282,16 +282,16 @@ def test_hl_gauss_target_kernels_match_the_torch_path(name: str, dtype: torch.dt
     # on edges, between them, at both ends, beyond them, far beyond, and NaN
     y = torch.cat([edges, (edges[1:] + edges[:-1]) / 2, torch.tensor([-1e30, 1e30, 7.0, -9.0])])
     y = torch.cat([y, torch.tensor([float("nan")])]).to(dtype)
-    sigma = 0.4 if is_uniform else 0.02  # both give windows narrower than the support
-    window = F._window_size(sigma, float((edges[1:] - edges[:-1]).min()), k)
+    sigma = 0.3 if is_uniform else 0.02  # both give windows narrower than the support
+    window = F._window_size(sigma, float((edges[1:] - edges[:-1]).min()), k, dtype)
     assert window < k
     rows = torch.rand(y.numel(), dtype=dtype)
     nw, nans = native.hl_gauss_dense_weights(y, edges, sigma, window, uniform, rows, 1.0, dtype)
     assert nans == 1
     _, p = F._hl_gauss_window_fast(y, edges, sigma, k, uniform)  # dense, all bins
     expected = -rows.unsqueeze(-1) * p
-    # the kernels cut the Gaussian 6 sigma out (below float32 resolution; ~1e-9 in float64)
-    tol = 5e-9 if dtype == torch.float64 else 3e-7
+    # the window reaches 6 sigma in float32 and 9 sigma in float64: below either's resolution
+    tol = 1e-12 if dtype == torch.float64 else 3e-7
     torch.testing.assert_close(nw[:-1], expected[:-1], rtol=0, atol=tol)
     assert torch.isnan(nw[-1]).any()
     # the window form: the same masses, found from the standardised edges
