@@ -43,9 +43,9 @@ __all__ = ["available", "info", "set_enabled"]
 _ABI_VERSION = 8
 _DIR = Path(__file__).resolve().parent
 #: Logits (rows x bins) from which the kernels split rows over ``torch.get_num_threads()``
-#: threads. Each call starts its threads (about 50 us each on the development VM), so below
-#: about a million logits one thread is faster.
-PARALLEL_MIN_LOGITS = 1 << 20
+#: threads. Each call starts its threads (50-100 us on the 2-core development VM, where 2
+#: threads were slower at 413K logits and 1.3x faster at 827K), so smaller calls use one.
+PARALLEL_MIN_LOGITS = 1 << 19
 
 _P = ctypes.c_void_p
 _I64 = ctypes.c_int64
