@@ -180,9 +180,11 @@ def _weigh_and_mask(loss: Tensor, weight: Tensor | None, mask: Tensor | None) ->
 #: traffic. Measured in ``benchmarks/loss_speed.py``; it changes speed only, never results.
 DENSE_MAX_LOGITS = 64 * 1024
 #: With the native kernels (:mod:`hlgauss_torch.native`) loaded, their fused autograd function
-#: takes over from this many logits; below it PyTorch's own ``log_softmax`` autograd costs less
-#: than any custom autograd function. Measured like ``DENSE_MAX_LOGITS``.
-NATIVE_MIN_LOGITS = 8 * 1024
+#: computes the cross-entropy from this many logits; below it a C-built dense target and
+#: PyTorch's own ``log_softmax`` autograd cost less than any custom autograd function. HL-Gauss
+#: switches earlier (its dense target costs more). Measured like ``DENSE_MAX_LOGITS``.
+NATIVE_MIN_LOGITS = 16 * 1024
+NATIVE_MIN_LOGITS_HL_GAUSS = 4 * 1024
 _SCATTER_CHUNK_FRACTION = 16  # the backward's int64 window index stays <= 1/8 of the logits
 
 
@@ -614,7 +616,7 @@ def hl_gauss_loss(
         if fused:
             fold = _Folded(flat.shape[0], reduction, weight, mask, dtype)
             scale = fold.scale or 1.0
-            if flat.numel() < NATIVE_MIN_LOGITS:  # C target, PyTorch autograd
+            if flat.numel() < NATIVE_MIN_LOGITS_HL_GAUSS:  # C target, PyTorch autograd
                 nw, nans = _native.hl_gauss_dense_weights(
                     t, edges, sigma, window, uniform, fold.rows, scale, dtype
                 )

@@ -6,8 +6,9 @@ On CPU float32/float64 tensors the losses' target constructions and their cross-
 * HL-Gauss (clipped) and Two-Hot targets are built per row, counting NaN targets on the way
   (so the default NaN check costs no extra pass); C51's projection walks the atoms once per
   row.
-* Below ``functional.NATIVE_MIN_LOGITS`` the cross-entropy then runs through PyTorch's own
-  ``log_softmax`` autograd, which costs less than any custom autograd function at that size.
+* Below ``functional.NATIVE_MIN_LOGITS`` (``NATIVE_MIN_LOGITS_HL_GAUSS`` for HL-Gauss) the
+  cross-entropy then runs through PyTorch's own ``log_softmax`` autograd, which costs less
+  than any custom autograd function at that size.
 * From there one kernel reads each row once: the max, the exponentials (kept in the gradient
   buffer), the loss and, when the logits need a gradient, ``softmax(l_n) - p_n`` for an
   upstream gradient of 1; the backward only scales it. The gradient is the only ``(N, K)``
