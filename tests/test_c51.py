@@ -140,7 +140,11 @@ def test_property_projection_is_a_distribution(
     ref = _rows_ref(
         c51_bracket_ref, q, r, torch.full((b,), gamma), d.float(), proj.atoms.double().tolist()
     )
-    np.testing.assert_allclose(out.double().numpy(), ref, rtol=0, atol=5e-6)
+    # float32 holds gamma * z_j to half an ulp of |z|, which moves the split between two atoms
+    # by that much relative to their spacing (1.5e-5 for atoms near -257 spaced 1 apart)
+    spacing = width / (k - 1)
+    resolution = 2.0**-24 * max(abs(lo), abs(lo + width)) / spacing
+    np.testing.assert_allclose(out.double().numpy(), ref, rtol=0, atol=5e-6 + 2 * resolution)
 
 
 # ------------------------------------------------------------------------------------------

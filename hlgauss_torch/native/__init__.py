@@ -58,6 +58,14 @@ _EDGES_ARGS = [_P, _I64, _P, _I64, _I64, _F64, _INT, _F64, _F64, _P, _P]
 _DENSE_ARGS = [_P, _I64, _P, _I64, _I64, _F64, _INT, _F64, _F64, _P, _F64, _P]
 _TWO_HOT_ARGS = [_P, _I64, _P, _I64, _INT, _F64, _F64, _P, _F64, _P, _P, _P]
 _C51_ARGS = [_P, _I64, _I64, _P, _P, _INT, _P, _P, _P]
+#: the entry points, ``hlg_<name>_f32`` and ``hlg_<name>_f64``: (return type, argument types)
+_SIGNATURES: dict[str, tuple[Any, list[Any]]] = {
+    "ce_forward": (_F64, _FWD_ARGS),
+    "gauss_edges": (_I64, _EDGES_ARGS),
+    "gauss_dense": (_I64, _DENSE_ARGS),
+    "two_hot": (_I64, _TWO_HOT_ARGS),
+    "c51_project": (None, _C51_ARGS),
+}
 _TARGET_WEIGHTS, _TARGET_ERF = 0, 1
 _INV_SQRT2 = 0.7071067811865476
 
@@ -87,16 +95,9 @@ def _load() -> tuple[Any, dict[str, Any]]:
             state["reason"] = f"stale build (ABI {abi}, expected {_ABI_VERSION}): rebuild it"
             return None, state
         for suffix in ("f32", "f64"):
-            fwd = getattr(lib, f"hlg_ce_forward_{suffix}")
-            fwd.restype, fwd.argtypes = _F64, _FWD_ARGS
-            edges = getattr(lib, f"hlg_gauss_edges_{suffix}")
-            edges.restype, edges.argtypes = _I64, _EDGES_ARGS
-            dense = getattr(lib, f"hlg_gauss_dense_{suffix}")
-            dense.restype, dense.argtypes = _I64, _DENSE_ARGS
-            two_hot = getattr(lib, f"hlg_two_hot_{suffix}")
-            two_hot.restype, two_hot.argtypes = _I64, _TWO_HOT_ARGS
-            c51 = getattr(lib, f"hlg_c51_project_{suffix}")
-            c51.restype, c51.argtypes = None, _C51_ARGS
+            for name, (restype, argtypes) in _SIGNATURES.items():
+                f = getattr(lib, f"hlg_{name}_{suffix}")
+                f.restype, f.argtypes = restype, argtypes
     except (OSError, AttributeError) as e:  # pragma: no cover - a broken build
         state["reason"] = f"failed to load: {e}"
         return None, state
@@ -108,10 +109,7 @@ _LIB, _STATE = _load()
 #: per dtype, the entry points by name (see kernels.c)
 _KERNELS: dict[torch.dtype, dict[str, Any]] = (
     {
-        dtype: {
-            name: getattr(_LIB, f"hlg_{name}_{suffix}")
-            for name in ("ce_forward", "gauss_edges", "gauss_dense", "two_hot", "c51_project")
-        }
+        dtype: {name: getattr(_LIB, f"hlg_{name}_{suffix}") for name in _SIGNATURES}
         for dtype, suffix in ((torch.float32, "f32"), (torch.float64, "f64"))
     }
     if _LIB is not None
