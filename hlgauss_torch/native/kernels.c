@@ -412,15 +412,7 @@ HLG_WINDOW_DOT(double, f64)
         if (uniform) {                                                                         \
             bin = (int64_t)floor((double)((vi - (T)lo) * (T)inv_width));                       \
         } else {                                                                               \
-            int64_t lo_i = 1, hi_i = K; /* first interior edge above vi, in edges[1..K-1] */   \
-            while (lo_i < hi_i) {                                                              \
-                const int64_t mid = (lo_i + hi_i) / 2;                                         \
-                if (edges[mid] <= vi)                                                          \
-                    lo_i = mid + 1;                                                            \
-                else                                                                           \
-                    hi_i = mid;                                                                \
-            }                                                                                  \
-            bin = lo_i - 1;                                                                    \
+            bin = first_above_##SUF(edges, 1, K, vi) - 1; /* among the interior edges */       \
         }                                                                                      \
         const int64_t s = bin - window / 2, last = K - window;                                 \
         return s < 0 ? 0 : (s > last ? last : s);                                              \
@@ -474,6 +466,22 @@ HLG_WINDOW_DOT(double, f64)
         return nans;                                                                           \
     }
 
+/* First index i in [lo, hi) with a[i] > v (hi if none), for increasing a: a binary search,
+ * torch.bucketize(v, a[lo:hi], right=True) + lo. */
+#define HLG_SEARCH(T, SUF)                                                                     \
+    HLG_INLINE int64_t first_above_##SUF(const T *a, int64_t lo, int64_t hi, T v) {            \
+        while (lo < hi) {                                                                      \
+            const int64_t mid = lo + (hi - lo) / 2;                                            \
+            if (a[mid] <= v)                                                                   \
+                lo = mid + 1;                                                                  \
+            else                                                                               \
+                hi = mid;                                                                      \
+        }                                                                                      \
+        return lo;                                                                             \
+    }
+HLG_SEARCH(float, f32)
+HLG_SEARCH(double, f64)
+
 /* Two-Hot target (paper §3.1; MuZero): y clamped into [z_0, z_{K-1}] splits its mass between
  * the two atoms around it, p_lo = (z_hi - y) / (z_hi - z_lo), p_hi = 1 - p_lo. Writes
  * nw = -r_n (p_lo, p_hi) at start[n] = lo as a window of 2 (w (n, 2), start), or densely into
@@ -499,15 +507,7 @@ HLG_WINDOW_DOT(double, f64)
             } else {                                                                           \
                 T c = v < z[0] ? z[0] : (v > z[K - 1] ? z[K - 1] : v);                         \
                 const T ci = c != c ? (T)0 : c;                                                \
-                int64_t a = 0, b = K; /* first atom above ci */                                \
-                while (a < b) {                                                                \
-                    const int64_t mid = (a + b) / 2;                                           \
-                    if (z[mid] <= ci)                                                          \
-                        a = mid + 1;                                                           \
-                    else                                                                       \
-                        b = mid;                                                               \
-                }                                                                              \
-                lo = a - 1;                                                                    \
+                lo = first_above_##SUF(z, 0, K, ci) - 1;                                       \
                 lo = lo < 0 ? 0 : (lo > K - 2 ? K - 2 : lo);                                   \
                 frac = (c - z[lo]) / (z[lo + 1] - z[lo]);                                      \
                 frac = frac < 0 ? 0 : (frac > 1 ? 1 : frac); /* NaN stays NaN */               \
