@@ -195,9 +195,6 @@ def _no_autocast(device_type: str) -> contextlib.AbstractContextManager[Any]:
     return contextlib.nullcontext()
 
 
-_may_overwrite_saved = _native.may_overwrite_saved
-
-
 class _WindowCrossEntropy(torch.autograd.Function):
     """``sum_{n, j} nw[n, j] * log_softmax(l)[n, start[n] + j]`` (or one value per row).
 
@@ -234,7 +231,7 @@ class _WindowCrossEntropy(torch.autograd.Function):
     ) -> tuple[Tensor, None, None, None, None]:
         logp, start, nw = ctx.saved_tensors
         n, k = nw.shape
-        grad = logp.exp_() if _may_overwrite_saved() else logp.exp()  # softmax
+        grad = logp.exp_() if _native.may_overwrite_saved() else logp.exp()  # softmax
         if ctx.per_row:
             g = g.unsqueeze(-1)
             grad.mul_(g)

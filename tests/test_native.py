@@ -408,10 +408,10 @@ def test_every_built_variant_matches_the_reference() -> None:
         lib = ctypes.CDLL(str(path))
         fwd = lib.hlg_ce_forward_f32
         fwd.restype, fwd.argtypes = ctypes.c_double, native._FWD_ARGS
-        stats, rows, grad = torch.empty(70, 2), torch.empty(70), torch.empty(70, 101)
+        rows, grad = torch.empty(70), torch.empty(70, 101)
         fwd(
             logits.data_ptr(), 70, 101, start.data_ptr(), nw.data_ptr(), 11, 0, None, 1.0,
-            stats.data_ptr(), rows.data_ptr(), grad.data_ptr(), 1,
+            rows.data_ptr(), grad.data_ptr(), 1,
         )  # fmt: skip
         torch.testing.assert_close(rows.double(), ref, rtol=2e-6, atol=1e-5, msg=path.name)
         torch.testing.assert_close(grad.double(), ref_grad, rtol=1e-6, atol=1e-7, msg=path.name)

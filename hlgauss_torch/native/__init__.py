@@ -12,7 +12,7 @@ On CPU float32/float64 tensors the losses' target constructions and their cross-
 * From there one kernel reads each row once: the max, the exponentials (kept in the gradient
   buffer), the loss and, when the logits need a gradient, ``softmax(l_n) - p_n`` for an
   upstream gradient of 1; the backward only scales it. The gradient is the only ``(N, K)``
-  buffer, and two numbers per row are kept.
+  buffer.
 
 Results agree with the pure-PyTorch path to float32 rounding (the test suite runs the loss
 tests on both paths against the same float64 references). The kernels are compiled at install
@@ -41,7 +41,7 @@ from torch import Tensor
 
 __all__ = ["available", "info", "set_enabled"]
 
-_ABI_VERSION = 8
+_ABI_VERSION = 9
 _DIR = Path(__file__).resolve().parent
 #: Logits (rows x bins) from which the kernels split rows over ``torch.get_num_threads()``
 #: threads. Each call starts its threads (50-100 us on the 2-core development VM, where 2
@@ -53,7 +53,7 @@ _I64 = ctypes.c_int64
 _INT = ctypes.c_int
 _F64 = ctypes.c_double
 # pointers, sizes, then the target's kind, row factors and scale (see kernels.c)
-_FWD_ARGS = [_P, _I64, _I64, _P, _P, _I64, _INT, _P, _F64, _P, _P, _P, _INT]
+_FWD_ARGS = [_P, _I64, _I64, _P, _P, _I64, _INT, _P, _F64, _P, _P, _INT]
 _EDGES_ARGS = [_P, _I64, _P, _I64, _I64, _F64, _INT, _F64, _F64, _P, _P]
 _DENSE_ARGS = [_P, _I64, _P, _I64, _I64, _F64, _INT, _F64, _F64, _P, _F64, _P]
 _TWO_HOT_ARGS = [_P, _I64, _P, _I64, _INT, _F64, _F64, _P, _F64, _P, _P, _P]
@@ -211,7 +211,7 @@ class _NativeCrossEntropy(torch.autograd.Function):
     When the logits need a gradient, the forward computes it for ``g = 1`` in the same pass
     over each row (the row is read from memory once, not once per direction) and the backward
     only scales it by ``g`` (nothing to do for the usual ``loss.backward()``). The gradient is
-    then the only ``(N, K)`` buffer; besides it, two numbers per row are kept. Unless the graph
+    then the only ``(N, K)`` buffer. Unless the graph
     is retained, the backward hands that buffer over instead of copying it.
     """
 
@@ -227,7 +227,6 @@ class _NativeCrossEntropy(torch.autograd.Function):
         per_row: bool,
     ) -> Tensor:
         n, num_bins = logits.shape
-        stats = torch.empty(n, 2, dtype=logits.dtype)  # row max and log of the shifted sum
         out = torch.empty(n, dtype=logits.dtype) if per_row else None
         grad = torch.empty_like(logits) if ctx.needs_input_grad[0] else None
         total = _KERNELS[logits.dtype]["ce_forward"](
@@ -240,7 +239,6 @@ class _NativeCrossEntropy(torch.autograd.Function):
             kind,
             _ptr(rows),
             scale,
-            stats.data_ptr(),
             _ptr(out),
             _ptr(grad),
             _threads(logits.numel()),
@@ -285,6 +283,23 @@ def cross_entropy(logits: Tensor, start: Tensor | None, nw: Tensor, per_row: boo
     return _NativeCrossEntropy.apply(logits, start, nw, _TARGET_WEIGHTS, None, 1.0, per_row)
 
 
+def _target_inputs(
+    target: Tensor,
+    support: Tensor,
+    uniform: tuple[float, float] | None,
+    rows: Tensor | None,
+    dtype: torch.dtype,
+) -> tuple[Tensor, Tensor, Tensor | None, float, float]:
+    """The target kernels' inputs: targets, support and row factors in ``dtype``.
+
+    All contiguous, followed by the uniform support's origin and inverse spacing (placeholders
+    that the kernels ignore for a custom support).
+    """
+    lo, spacing = uniform if uniform is not None else (0.0, 1.0)
+    rows = None if rows is None else _dense(rows, dtype)
+    return _dense(target, dtype), _dense(support, dtype), rows, lo, 1.0 / spacing
+
+
 def hl_gauss_cross_entropy(
     logits: Tensor,
     target: Tensor,
@@ -321,10 +336,9 @@ def hl_gauss_cross_entropy(
     dtype = logits.dtype
     n, num_bins = logits.shape
     window = min(window, num_bins)
-    y, e = _dense(target, dtype), _dense(edges, dtype)
+    y, e, rows, lo, inv_width = _target_inputs(target, edges, uniform, rows, dtype)
     x = torch.empty(n, window + 1, dtype=dtype)
     start = torch.empty(n, dtype=torch.int64) if window < num_bins else None
-    lo, width = uniform if uniform is not None else (0.0, 1.0)
     nans = _KERNELS[dtype]["gauss_edges"](
         y.data_ptr(),
         n,
@@ -334,13 +348,11 @@ def hl_gauss_cross_entropy(
         _INV_SQRT2 / sigma,
         int(uniform is not None),
         lo,
-        1.0 / width,
+        inv_width,
         _ptr(start),
         x.data_ptr(),
     )
     x.erf_()
-    if rows is not None:
-        rows = _dense(rows, dtype)
     out = _NativeCrossEntropy.apply(logits, start, x, _TARGET_ERF, rows, scale, per_row)
     return out, int(nans)
 
@@ -367,12 +379,9 @@ def hl_gauss_dense_weights(
         ``(N, K)`` weights and the number of NaN targets (their rows are NaN).
     """
     num_bins = edges.numel() - 1
-    y, e = _dense(target, dtype), _dense(edges, dtype)
+    y, e, rows, lo, inv_width = _target_inputs(target, edges, uniform, rows, dtype)
     n = y.numel()
     nw = torch.empty(n, num_bins, dtype=dtype)
-    lo, width = uniform if uniform is not None else (0.0, 1.0)
-    if rows is not None:
-        rows = _dense(rows, dtype)
     nans = _KERNELS[dtype]["gauss_dense"](
         y.data_ptr(),
         n,
@@ -382,7 +391,7 @@ def hl_gauss_dense_weights(
         _INV_SQRT2 / sigma,
         int(uniform is not None),
         lo,
-        1.0 / width,
+        inv_width,
         _ptr(rows),
         scale,
         nw.data_ptr(),
@@ -407,13 +416,10 @@ def two_hot_weights(
         and ``(N, K)`` weights. ``nans`` counts NaN targets (their rows are NaN).
     """
     num_bins = locations.numel()
-    y, z = _dense(target, dtype), _dense(locations, dtype)
+    y, z, rows, z0, inv_spacing = _target_inputs(target, locations, uniform, rows, dtype)
     n = y.numel()
     start = None if dense else torch.empty(n, dtype=torch.int64)
     w = torch.empty(n, num_bins if dense else 2, dtype=dtype)
-    z0, spacing = uniform if uniform is not None else (0.0, 1.0)
-    if rows is not None:
-        rows = _dense(rows, dtype)
     nans = _KERNELS[dtype]["two_hot"](
         y.data_ptr(),
         n,
@@ -421,7 +427,7 @@ def two_hot_weights(
         num_bins,
         int(uniform is not None),
         z0,
-        1.0 / spacing,
+        inv_spacing,
         _ptr(rows),
         scale,
         _ptr(start),

@@ -6,11 +6,10 @@
  * starting at s_n (k = K and s_n = 0 for a dense target). Its gradient is
  *     dCE_n / dl_n[i] = nw[n, i - s_n] - W_n softmax(l_n)[i],   W_n = sum_j nw[n, j].
  *
- * The forward reads each row from memory once: max, exponentials, the window, and stores two
- * numbers per row (max m, log s of the shifted sum). Given a gradient buffer it also writes
- * the gradient for an upstream gradient of 1 while the row is in cache (the exponentials are
- * stored and rescaled), so no backward pass over the logits is needed. Nothing of size N x K
- * is allocated besides the gradient. The target kernels below
+ * The forward reads each row from memory once: max, exponentials, the window. Given a
+ * gradient buffer it also writes the gradient for an upstream gradient of 1 while the row is
+ * in cache (the exponentials are stored and rescaled), so no backward pass over the logits is
+ * needed and nothing of size N x K is allocated besides the gradient. The target kernels below
  * build HL-Gauss, Two-Hot and C51 targets per row. GNU C (vector extensions) with no
  * dependency on torch: the Python side passes data pointers through ctypes, so one build works
  * with any torch version.
@@ -142,44 +141,23 @@ HLG_INLINE vi tail_mask(int64_t r) { /* lanes W - r .. W - 1 (the new entries) *
     return iota >= (int32_t)(W - r);
 }
 
-/* Row statistics: returns log(sum_j exp(l_j - m)) and stores the row max m. Kept apart, as
- * torch.log_softmax does: (l - m) - log s is exact to rounding where l - lse would lose the
- * low bits of large logits. */
-HLG_INLINE float lse_row_f32(const float *l, int64_t K, float *max_out) {
+/* Row statistics: returns log s, s = sum_j exp(l_j - m), and stores the row max m and s. Kept
+ * apart, as torch.log_softmax does: (l - m) - log s is exact to rounding where l - lse would
+ * lose the low bits of large logits. When d is not NULL the exponentials e_j = exp(l_j - m)
+ * are stored into it too (the gradient then only rescales them: one exp per entry). NaN fails
+ * every comparison and exp(NaN - m) makes the sum NaN; an inf max gives inf - inf = NaN the
+ * same way, as torch.log_softmax does. */
+HLG_INLINE float lse_row_f32(const float *l, int64_t K, float *max_out, float *sum_out,
+                             float *d) {
     if (K < W) {
         float m = l[0];
         for (int64_t j = 1; j < K; ++j) m = l[j] > m ? l[j] : m;
         float s = 0;
-        for (int64_t j = 0; j < K; ++j) s += expf(l[j] - m);
-        *max_out = m;
-        return logf(s);
-    }
-    const int64_t full = K / W * W, r = K - full;
-    vf m = vload(l);
-    for (int64_t j = W; j < full; j += W) {
-        m = vmax(m, vload(l + j));
-    }
-    if (r) {
-        m = vmax(m, vload(l + K - W));
-    }
-    const float mx = hmax(m);
-    const vf M = vsplat(mx);
-    vf s = vsplat(0.0f);
-    for (int64_t j = 0; j < full; j += W) s += vexp(vload(l + j) - M);
-    if (r) s += vsel(tail_mask(r), vexp(vload(l + K - W) - M), vsplat(0.0f));
-    *max_out = mx;
-    return logf(hsum(s));
-}
-
-/* lse_row_f32 that also stores e_j = exp(l_j - m) into d (the forward's gradient pass then
- * only scales it: one exp per entry instead of two) */
-HLG_INLINE float lse_store_row_f32(const float *l, int64_t K, float *max_out, float *sum_out,
-                                   float *d) {
-    if (K < W) {
-        float m = l[0];
-        for (int64_t j = 1; j < K; ++j) m = l[j] > m ? l[j] : m;
-        float s = 0;
-        for (int64_t j = 0; j < K; ++j) s += (d[j] = expf(l[j] - m));
+        for (int64_t j = 0; j < K; ++j) {
+            const float e = expf(l[j] - m);
+            if (d) d[j] = e;
+            s += e;
+        }
         *max_out = m;
         *sum_out = s;
         return logf(s);
@@ -193,12 +171,12 @@ HLG_INLINE float lse_store_row_f32(const float *l, int64_t K, float *max_out, fl
     vf s = vsplat(0.0f);
     for (int64_t j = 0; j < full; j += W) {
         const vf e = vexp(vload(l + j) - M);
-        memcpy(d + j, &e, sizeof e);
+        if (d) memcpy(d + j, &e, sizeof e);
         s += e;
     }
     if (r) {
         const vf e = vexp(vload(l + K - W) - M);
-        memcpy(d + K - W, &e, sizeof e);
+        if (d) memcpy(d + K - W, &e, sizeof e);
         s += vsel(tail_mask(r), e, vsplat(0.0f));
     }
     *max_out = mx;
@@ -225,23 +203,16 @@ HLG_INLINE void scale_row_f32(float *d, int64_t K, float c) {
 }
 
 /* float64 (gradcheck, float64 losses): scalar libm, exact to the last bit that matters. */
-HLG_INLINE double lse_row_f64(const double *l, int64_t K, double *max_out) {
-    /* NaN fails every comparison and exp(NaN - m) makes the sum NaN; an inf max gives
-     * inf - inf = NaN the same way, as torch.log_softmax does. */
+HLG_INLINE double lse_row_f64(const double *l, int64_t K, double *max_out, double *sum_out,
+                              double *d) {
     double m = l[0];
     for (int64_t j = 1; j < K; ++j) m = l[j] > m ? l[j] : m;
     double s = 0;
-    for (int64_t j = 0; j < K; ++j) s += exp(l[j] - m);
-    *max_out = m;
-    return log(s);
-}
-
-HLG_INLINE double lse_store_row_f64(const double *l, int64_t K, double *max_out,
-                                    double *sum_out, double *d) {
-    double m = l[0];
-    for (int64_t j = 1; j < K; ++j) m = l[j] > m ? l[j] : m;
-    double s = 0;
-    for (int64_t j = 0; j < K; ++j) s += (d[j] = exp(l[j] - m));
+    for (int64_t j = 0; j < K; ++j) {
+        const double e = exp(l[j] - m);
+        if (d) d[j] = e;
+        s += e;
+    }
     *max_out = m;
     *sum_out = s;
     return log(s);
@@ -304,7 +275,6 @@ HLG_WINDOW_DOT(double, f64)
         int kind;                                                                              \
         const T *rowf;                                                                         \
         T scale;                                                                               \
-        T *stats; /* (n, 2): row max, log of the shifted sum */                                \
         T *rows;                                                                               \
         T *grad;                                                                               \
         int64_t r0, r1;                                                                        \
@@ -334,13 +304,10 @@ HLG_WINDOW_DOT(double, f64)
             const T *lw = l + (a->start ? a->start[n] : 0);                                    \
             T m, sum = 0;                                                                      \
             T *d = a->grad ? a->grad + n * K : NULL;                                           \
-            const T logs =                                                                     \
-                d ? lse_store_row_##SUF(l, K, &m, &sum, d) : lse_row_##SUF(l, K, &m);          \
+            const T logs = lse_row_##SUF(l, K, &m, &sum, d);                                   \
             const T v = a->kind == HLG_TARGET_WEIGHTS                                          \
                             ? window_dot_##SUF(t, lw, k, m, logs)                              \
                             : erf_window_dot_##SUF(t, row_factor_##SUF(a, n), lw, k, m, logs); \
-            a->stats[2 * n] = m;                                                               \
-            a->stats[2 * n + 1] = logs;                                                        \
             if (a->rows) a->rows[n] = v;                                                       \
             if (d) { /* the gradient for g = 1: d holds exp(l - m), the row is in cache */     \
                 const T f = row_factor_##SUF(a, n);                                            \
@@ -391,10 +358,9 @@ HLG_WINDOW_DOT(double, f64)
      * read from memory once instead of once per direction). */                               \
     HLG_API double hlg_ce_forward_##SUF(const T *logits, int64_t n, int64_t K,                 \
                                         const int64_t *start, const T *tgt, int64_t k,         \
-                                        int kind, const T *rowf, double scale, T *stats,       \
+                                        int kind, const T *rowf, double scale,                 \
                                         T *rows, T *grad, int nthreads) {                      \
-        job_##SUF a = {logits, K, start, tgt, k, kind, rowf, (T)scale,                         \
-                       stats,  rows, grad, 0, n, 0.0};                                         \
+        job_##SUF a = {logits, K, start, tgt, k, kind, rowf, (T)scale, rows, grad, 0, n, 0.0};  \
         return run_##SUF(fwd_job_##SUF, &a, n, nthreads);                                      \
     }                                                                                          \
                                                                                                \
@@ -570,7 +536,7 @@ HLG_ROW_KERNELS(float, f32, erff)
 HLG_ROW_KERNELS(double, f64, erf)
 
 /* ABI version: bump when a signature changes; the loader refuses a mismatch. */
-HLG_API int hlg_abi_version(void) { return 8; }
+HLG_API int hlg_abi_version(void) { return 9; }
 
 /* Vector width this build was compiled for (4, 8 or 16 float lanes). */
 HLG_API int hlg_lanes(void) { return W; }
