@@ -142,11 +142,16 @@ def test_extreme_logits_behave_like_log_softmax() -> None:
     assert torch.isnan(out[1:4]).all()
 
 
+@pytest.mark.parametrize("mode", ["openmp", "pthreads"])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_threads_give_the_same_result(dtype: torch.dtype) -> None:
-    n = native.PARALLEL_MIN_LOGITS // 50 + 7  # above the threshold with K = 51
+def test_threads_give_the_same_result(dtype: torch.dtype, mode: str) -> None:
+    if mode == "openmp" and not torch.backends.openmp.is_available():
+        pytest.skip("this torch build has no OpenMP runtime to share")
+    # above the threshold with K = 51 in either mode
+    n = max(native.PTHREAD_MIN_LOGITS, 3 * native.OPENMP_GRAIN_LOGITS) // 50 + 7
     logits, start, nw = _inputs(n, 51, 11, dtype, seed=3)
     threads = torch.get_num_threads()
+    previous = native._set_threads(mode)
     results = []
     try:
         for t in (1, 3):
@@ -157,6 +162,7 @@ def test_threads_give_the_same_result(dtype: torch.dtype) -> None:
             results.append((out, grad))
     finally:
         torch.set_num_threads(threads)
+        native._set_threads(previous)
     (o1, g1), (o3, g3) = results
     torch.testing.assert_close(o1, o3, rtol=1e-6, atol=0)  # the total is summed in float64
     assert torch.equal(g1, g3)  # rows are independent: bit-identical

@@ -181,7 +181,9 @@ def test_loss_matches_reference(loss: str, double_q: bool) -> None:
     rewards = th.rand(b, 1, generator=gen) * 3
     dones = (th.rand(b, 1, generator=gen) < 0.3).float()
     discounts = 0.99 ** th.randint(1, 4, (b, 1), generator=gen).float()  # n-step discounts
-    got, oos, entropy = model._loss(obs, actions, next_obs, rewards, dones, discounts)
+    got, target_q, current = model._loss(obs, actions, next_obs, rewards, dones, discounts)
+    assert current is not None
+    _, oos, entropy = model._diagnostics([got.detach()], [target_q], [current])
 
     centers = model.q_net.centers
     with th.no_grad():
@@ -204,9 +206,26 @@ def test_loss_matches_reference(loss: str, double_q: bool) -> None:
         target_probs = c51.project(p_next, rewards, discounts, dones)
         ref = c51(logits, target_probs)
     th.testing.assert_close(got, ref)
-    th.testing.assert_close(oos, ((target < 0) | (target > 50)).float().mean())
+    th.testing.assert_close(target_q.squeeze(-1), target)
+    th.testing.assert_close(current, logits.detach())
+    assert oos == pytest.approx(((target < 0) | (target > 50)).float().mean().item())
     probs = logits.softmax(-1)
-    th.testing.assert_close(entropy, -(probs * probs.log()).sum(-1).mean())
+    assert entropy == pytest.approx(-(probs * probs.log()).sum(-1).mean().item(), rel=1e-5)
+
+
+def test_diagnostics_are_means_over_the_train_call() -> None:
+    model = tiny_dqn(loss="hl_gauss", num_bins=21)
+    gen = th.Generator().manual_seed(1)
+    losses = [th.tensor(1.0), th.tensor(3.0)]
+    targets = [th.tensor([[-1.0], [10.0]]), th.tensor([[20.0], [60.0], [51.0], [0.0]])]
+    logits = [th.randn(2, 21, generator=gen), th.randn(4, 21, generator=gen)]
+    mean_loss, oos, entropy = model._diagnostics(losses, targets, logits)
+    assert mean_loss == pytest.approx(2.0)
+    assert oos == pytest.approx(3 / 6)  # -1, 60 and 51 lie outside [0, 50]
+    probs = th.cat(logits).softmax(-1)
+    assert entropy == pytest.approx(-(probs * probs.log()).sum(-1).mean().item(), rel=1e-5)
+    scalar = tiny_dqn(loss="mse", num_bins=21)
+    assert scalar._diagnostics(losses, targets, [])[2] == 0.0
 
 
 def test_huber_reproduces_sb3_dqn_exactly() -> None:

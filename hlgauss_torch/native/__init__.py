@@ -21,12 +21,14 @@ missing (no C compiler at install, an unsupported platform) or disabled with the
 variable ``HLGAUSS_NATIVE=0`` or :func:`set_enabled`, every loss uses the pure-PyTorch path.
 They are never used on other devices, for other dtypes, under ``torch.compile`` tracing or
 under ``torch.func`` transforms. Rows are split over threads only from
-:data:`PARALLEL_MIN_LOGITS` logits. :func:`info` says which path is active and why.
+:data:`OPENMP_GRAIN_LOGITS` logits per thread, on torch's own OpenMP threads (or, without a
+shared OpenMP runtime, from :data:`PTHREAD_MIN_LOGITS` logits on threads started per call).
+:func:`info` says which path is active and why.
 
 Examples:
     >>> from hlgauss_torch import native
     >>> sorted(native.info())
-    ['available', 'enabled', 'lanes', 'library', 'reason']
+    ['available', 'enabled', 'lanes', 'library', 'reason', 'threads']
 """
 
 from __future__ import annotations
@@ -41,12 +43,17 @@ from torch import Tensor
 
 __all__ = ["available", "info", "set_enabled"]
 
-_ABI_VERSION = 9
+_ABI_VERSION = 10
 _DIR = Path(__file__).resolve().parent
-#: Logits (rows x bins) from which the kernels split rows over ``torch.get_num_threads()``
-#: threads. Each call starts its threads (50-100 us on the 2-core development VM, where 2
-#: threads were slower at 413K logits and 1.3x faster at 827K), so smaller calls use one.
-PARALLEL_MIN_LOGITS = 1 << 19
+#: Logits (rows x bins) per thread when the kernels share torch's OpenMP team: like ATen's
+#: own grain size, at least this many per thread and at most ``torch.get_num_threads()``
+#: threads (on the 2-core development VM, 2 threads broke even at 26K logits and were 1.6x
+#: faster from 100K).
+OPENMP_GRAIN_LOGITS = 1 << 14
+#: Logits from which rows are split over threads started per call, when there is no OpenMP
+#: runtime to share: each call then starts its threads (50-100 us on the development VM,
+#: where 2 such threads were slower at 413K logits and 1.3x faster at 827K).
+PTHREAD_MIN_LOGITS = 1 << 19
 
 _P = ctypes.c_void_p
 _I64 = ctypes.c_int64
@@ -71,7 +78,13 @@ _INV_SQRT2 = 0.7071067811865476
 
 
 def _load() -> tuple[Any, dict[str, Any]]:
-    state: dict[str, Any] = {"available": False, "library": None, "lanes": None, "reason": ""}
+    state: dict[str, Any] = {
+        "available": False,
+        "library": None,
+        "lanes": None,
+        "reason": "",
+        "threads": None,
+    }
     if os.environ.get("HLGAUSS_NATIVE", "1").strip() == "0":
         state["reason"] = "disabled by HLGAUSS_NATIVE=0"
         return None, state
@@ -102,7 +115,30 @@ def _load() -> tuple[Any, dict[str, Any]]:
         state["reason"] = f"failed to load: {e}"
         return None, state
     state.update(available=True, library=lib._name, lanes=int(lib.hlg_lanes()), reason="loaded")
+    lib.hlg_set_openmp.restype, lib.hlg_set_openmp.argtypes = _INT, [_P, _P, _P]
+    state["threads"] = "openmp" if _use_openmp(lib) else "pthreads"
     return lib, state
+
+
+def _use_openmp(lib: Any) -> bool:
+    """Hands the kernels torch's OpenMP runtime, when ATen runs on one that is loaded globally.
+
+    Rows are then split over the same (warm) team that torch's own operators use, instead of
+    threads started per call. ``HLGAUSS_NATIVE_OPENMP=0`` keeps the per-call threads.
+    """
+    if os.environ.get("HLGAUSS_NATIVE_OPENMP", "1").strip() == "0":
+        return False
+    if not torch.backends.openmp.is_available():
+        return False
+    try:
+        process = ctypes.CDLL(None)
+        entry = [
+            ctypes.cast(getattr(process, name), _P)
+            for name in ("GOMP_parallel", "omp_get_thread_num", "omp_get_num_threads")
+        ]
+    except (OSError, AttributeError):  # pragma: no cover - no globally visible libgomp
+        return False
+    return bool(lib.hlg_set_openmp(*entry))
 
 
 _LIB, _STATE = _load()
@@ -142,8 +178,26 @@ def set_enabled(enabled: bool) -> bool:
 
 
 def info() -> dict[str, Any]:
-    """``available``, the ``library`` file loaded, its float32 vector ``lanes``, a ``reason``."""
+    """``available``, the ``library`` file loaded, its float32 vector ``lanes``, a ``reason``.
+
+    Also ``threads``: ``"openmp"`` when rows are split over torch's OpenMP threads,
+    ``"pthreads"`` when over threads started per call (``None`` when not loaded), and whether
+    the kernels are ``enabled``.
+    """
     return dict(_STATE, enabled=_ENABLED)
+
+
+def _set_threads(mode: str) -> str:
+    """Switches between ``"openmp"`` and ``"pthreads"`` (tests, benchmarks); returns the old."""
+    previous = _STATE["threads"]
+    if _LIB is None or mode not in ("openmp", "pthreads"):
+        raise ValueError(f"mode must be 'openmp' or 'pthreads' (kernels loaded), got {mode!r}")
+    if mode == "pthreads":
+        _LIB.hlg_set_openmp(None, None, None)
+    elif not _use_openmp(_LIB):
+        raise RuntimeError("no OpenMP runtime is loaded globally to share")
+    _STATE["threads"] = mode
+    return previous
 
 
 def _functorch_active() -> bool:
@@ -169,7 +223,10 @@ def usable(logits: Tensor) -> bool:
 
 
 def _threads(numel: int) -> int:
-    return torch.get_num_threads() if numel >= PARALLEL_MIN_LOGITS else 1
+    """Threads for a kernel over ``numel`` logits (see :data:`OPENMP_GRAIN_LOGITS`)."""
+    if _STATE.get("threads") == "openmp":
+        return max(1, min(torch.get_num_threads(), numel // OPENMP_GRAIN_LOGITS))
+    return torch.get_num_threads() if numel >= PTHREAD_MIN_LOGITS else 1
 
 
 def _ptr(t: Tensor | None) -> int | None:

@@ -26,6 +26,31 @@
 #define HLG_API __attribute__((visibility("default")))
 #define HLG_INLINE static inline __attribute__((always_inline))
 
+/* Threads: when the process has an OpenMP runtime loaded (PyTorch's CPU wheels load libgomp
+ * globally for ATen's own parallel loops), the Python side hands its GOMP_parallel,
+ * omp_get_thread_num and omp_get_num_threads to hlg_set_openmp and rows are split over that
+ * runtime's team, the same warm threads torch's operators use. Otherwise each parallel call
+ * starts pthreads (tens of microseconds per call, so only worth it for large batches). No
+ * OpenMP headers or link flags are needed: GOMP_parallel is libgomp's (and LLVM/Intel
+ * OpenMP's compatibility) entry point for `#pragma omp parallel`. */
+typedef void (*hlg_gomp_parallel_t)(void (*)(void *), void *, unsigned, unsigned);
+typedef int (*hlg_omp_int_t)(void);
+static hlg_gomp_parallel_t hlg_gomp_parallel = NULL;
+static hlg_omp_int_t hlg_omp_thread_num = NULL, hlg_omp_num_threads = NULL;
+
+/* Sets (all three non-NULL) or clears (any NULL) the OpenMP entry points; returns whether
+ * parallel calls now use them. */
+HLG_API int hlg_set_openmp(void *parallel, void *thread_num, void *num_threads) {
+    if (parallel && thread_num && num_threads) {
+        hlg_omp_thread_num = (hlg_omp_int_t)thread_num;
+        hlg_omp_num_threads = (hlg_omp_int_t)num_threads;
+        hlg_gomp_parallel = (hlg_gomp_parallel_t)parallel;
+        return 1;
+    }
+    hlg_gomp_parallel = NULL;
+    return 0;
+}
+
 /* float32: GCC/Clang generic vectors as wide as the target's registers (16 lanes with AVX-512,
  * 8 with AVX, 4 with SSE2 or NEON), so the loops vectorise the same way at any -O level and
  * with no fast-math flags. The build compiles this file once per x86-64 level (hatch_build.py)
@@ -323,6 +348,25 @@ HLG_WINDOW_DOT(double, f64)
         return NULL;                                                                           \
     }                                                                                          \
                                                                                                \
+    typedef struct {                                                                           \
+        void *(*fn)(void *);                                                                   \
+        const job_##SUF *base;                                                                 \
+        int64_t n;                                                                             \
+        double *totals;                                                                        \
+    } team_##SUF;                                                                              \
+                                                                                               \
+    /* one OpenMP team member's share of the rows */                                           \
+    static void team_job_##SUF(void *arg) {                                                    \
+        const team_##SUF *tm = (const team_##SUF *)arg;                                        \
+        const int64_t t = hlg_omp_thread_num(), nt = hlg_omp_num_threads();                    \
+        job_##SUF j = *tm->base;                                                               \
+        j.r0 = tm->n * t / nt;                                                                 \
+        j.r1 = tm->n * (t + 1) / nt;                                                           \
+        j.total = 0.0;                                                                         \
+        tm->fn(&j);                                                                            \
+        tm->totals[t] = j.total;                                                               \
+    }                                                                                          \
+                                                                                               \
     static double run_##SUF(void *(*fn)(void *), job_##SUF *base, int64_t n, int nthreads) {   \
         if (nthreads > 64) nthreads = 64;                                                      \
         if (nthreads <= 1 || n < 2 * nthreads) {                                               \
@@ -330,6 +374,14 @@ HLG_WINDOW_DOT(double, f64)
             base->r1 = n;                                                                      \
             fn(base);                                                                          \
             return base->total;                                                                \
+        }                                                                                      \
+        if (hlg_gomp_parallel) { /* the team may be smaller than asked: unused slots stay 0 */ \
+            double totals[64] = {0};                                                           \
+            team_##SUF tm = {fn, base, n, totals};                                             \
+            hlg_gomp_parallel(team_job_##SUF, &tm, (unsigned)nthreads, 0);                     \
+            double total = 0.0;                                                                \
+            for (int t = 0; t < nthreads; ++t) total += totals[t];                             \
+            return total;                                                                      \
         }                                                                                      \
         job_##SUF jobs[64];                                                                    \
         pthread_t tid[64];                                                                     \
@@ -536,7 +588,7 @@ HLG_ROW_KERNELS(float, f32, erff)
 HLG_ROW_KERNELS(double, f64, erf)
 
 /* ABI version: bump when a signature changes; the loader refuses a mismatch. */
-HLG_API int hlg_abi_version(void) { return 9; }
+HLG_API int hlg_abi_version(void) { return 10; }
 
 /* Vector width this build was compiled for (4, 8 or 16 float lanes). */
 HLG_API int hlg_lanes(void) { return W; }

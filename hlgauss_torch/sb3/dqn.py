@@ -267,13 +267,16 @@ class HLGaussDQN(DQN):
         """Runs ``gradient_steps`` updates on minibatches of ``batch_size`` replay samples."""
         self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
-        # Diagnostics are summed on the device: [loss, target_out_of_support, q_entropy].
-        stats = th.zeros(3, device=self.device)
+        # The diagnostics' inputs are kept (detached) and reduced once after the loop, in a
+        # few batched ops rather than a few small ops per step, with one host sync.
+        losses: list[th.Tensor] = []
+        targets: list[th.Tensor] = []
+        predictions: list[th.Tensor] = []
         for _ in range(gradient_steps):
             replay_data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
             # For n-step replay, discounts are gamma ** n (fewer steps at episode ends).
             discounts = replay_data.discounts if replay_data.discounts is not None else self.gamma
-            loss, target_oos, entropy = self._loss(
+            loss, target_q, current_logits = self._loss(
                 replay_data.observations,
                 replay_data.actions,
                 replay_data.next_observations,
@@ -285,15 +288,45 @@ class HLGaussDQN(DQN):
             loss.backward()
             th.nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
             self.policy.optimizer.step()
-            stats += th.stack((loss.detach(), target_oos, entropy))
+            losses.append(loss.detach())
+            targets.append(target_q)
+            if current_logits is not None:
+                predictions.append(current_logits)
 
         self._n_updates += gradient_steps
-        mean_loss, oos, q_entropy = (stats / max(gradient_steps, 1)).tolist()  # the one sync
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        if not losses:
+            return
+        mean_loss, oos, q_entropy = self._diagnostics(losses, targets, predictions)
         self.logger.record("train/loss", mean_loss)
         self.logger.record("train/target_out_of_support", oos)
         if self.q_net.is_categorical:
             self.logger.record("train/q_entropy", q_entropy)
+
+    def _diagnostics(
+        self, losses: list[th.Tensor], targets: list[th.Tensor], predictions: list[th.Tensor]
+    ) -> tuple[float, float, float]:
+        """Loss, out-of-support fraction and entropy, as means over a :meth:`train` call.
+
+        The fraction counts TD targets outside ``[v_min, v_max]``; the entropy (nats) is that
+        of the predicted distributions (0 for scalar heads).
+
+        Args:
+            losses: One 0-d loss per gradient step.
+            targets: One ``(B, 1)`` TD target per step.
+            predictions: One detached ``(B, K)`` batch of logits (taken actions) per step, or
+                none for a scalar head.
+        """
+        target_q = th.cat(targets)
+        entropy = (
+            F.categorical_entropy(th.cat(predictions)).mean()
+            if predictions
+            else target_q.new_zeros(())
+        )
+        oos = F.out_of_support_fraction(target_q, self.v_min, self.v_max)
+        means = (th.stack(losses).float().mean(), oos.float(), entropy.float())
+        mean_loss, oos_value, entropy_value = th.stack(means).tolist()  # the one sync
+        return mean_loss, oos_value, entropy_value
 
     def _loss(
         self,
@@ -303,8 +336,8 @@ class HLGaussDQN(DQN):
         rewards: th.Tensor,
         dones: th.Tensor,
         discounts: th.Tensor | float,
-    ) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
-        """Loss of one minibatch and its diagnostics (0-d tensors, no host sync).
+    ) -> tuple[th.Tensor, th.Tensor, th.Tensor | None]:
+        """Loss of one minibatch and the inputs of its diagnostics.
 
         Args:
             observations: Batch of ``B`` observations (tensor or dict of tensors).
@@ -315,8 +348,8 @@ class HLGaussDQN(DQN):
             discounts: ``(B, 1)`` per-sample discounts or the float ``gamma``.
 
         Returns:
-            ``(loss, fraction of TD targets outside [v_min, v_max], mean entropy)``; the
-            entropy is 0 for the scalar losses.
+            ``(loss, TD targets (B, 1), detached logits (B, K) of the taken actions)``; the
+            logits are ``None`` for the scalar losses. No host sync.
         """
         categorical = self.q_net.is_categorical
         with th.no_grad():
@@ -333,7 +366,6 @@ class HLGaussDQN(DQN):
                 next_value, next_actions = next_q.max(dim=1, keepdim=True)
             not_done = 1.0 - dones
             target_q = rewards + not_done * discounts * next_value  # (B, 1)
-            target_oos = F.out_of_support_fraction(target_q, self.v_min, self.v_max)
             if self.loss == "c51":
                 k = self.num_bins
                 greedy = next_probs.gather(1, next_actions.unsqueeze(-1).expand(-1, 1, k))
@@ -347,7 +379,7 @@ class HLGaussDQN(DQN):
                 loss = torch_f.smooth_l1_loss(current_q, target_q)
             else:
                 loss = torch_f.mse_loss(current_q, target_q)
-            return loss, target_oos, th.zeros((), device=target_oos.device)
+            return loss, target_q, None
 
         logits = self.q_net.forward_logits(observations)  # (B, A, K)
         index = actions.long().unsqueeze(-1).expand(-1, 1, logits.shape[-1])
@@ -359,9 +391,7 @@ class HLGaussDQN(DQN):
             loss = torch_f.mse_loss(current_q, target_q.squeeze(-1))
         else:
             loss = self._loss_fn(current_logits, target_q)  # type: ignore[misc]
-        with th.no_grad():
-            entropy = F.categorical_entropy(current_logits).mean()
-        return loss, target_oos, entropy
+        return loss, target_q, current_logits.detach()
 
     def learn(
         self: SelfHLGaussDQN,
