@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+from typing import Any
 
 import pytest
 import torch
@@ -54,6 +55,17 @@ def test_loaded_when_required() -> None:
     assert info["available"], info["reason"]
     assert info["lanes"] in (4, 8, 16)
     assert info["library"].endswith(".so")
+    if torch.backends.openmp.is_available() and os.environ.get("HLGAUSS_NATIVE_OPENMP") != "0":
+        assert info["threads"] == "openmp"  # sharing torch's OpenMP team
+
+
+def test_openmp_sharing_can_be_turned_off() -> None:
+    code = "from hlgauss_torch import native; print(native.info()['threads'])"
+    env = dict(os.environ, HLGAUSS_NATIVE_OPENMP="0")
+    out = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True
+    )
+    assert out.stdout.strip() == "pthreads"
 
 
 @settings(max_examples=60, deadline=None)
@@ -308,7 +320,7 @@ def test_hl_gauss_target_kernels_match_the_torch_path(name: str, dtype: torch.dt
     nans = edges_kernel(
         y.data_ptr(), y.numel(), edges.contiguous().data_ptr(), k, window,
         native._INV_SQRT2 / sigma, int(uniform is not None), lo, 1.0 / width,
-        start.data_ptr(), x.data_ptr(),
+        start.data_ptr(), x.data_ptr(), 1,
     )  # fmt: skip
     assert nans == 1
     assert int(start.min()) >= 0 and int(start.max()) <= k - window
@@ -317,6 +329,47 @@ def test_hl_gauss_target_kernels_match_the_torch_path(name: str, dtype: torch.dt
     dense = torch.zeros(y.numel() - 1, k, dtype=dtype)
     dense.scatter_(1, start[:-1, None] + torch.arange(window), p_win)
     torch.testing.assert_close(dense, p[:-1], rtol=0, atol=tol)
+
+
+@pytest.mark.skipif(
+    native.info()["threads"] != "openmp", reason="target kernels use threads only with OpenMP"
+)
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_target_kernels_split_over_threads_give_the_same_result(dtype: torch.dtype) -> None:
+    """Rows split over an OpenMP team: bit-identical outputs, NaN counts summed over threads."""
+    g = torch.Generator().manual_seed(11)
+    n, k, window = 5003, 101, 11
+    y = (30 * torch.rand(n, generator=g) - 15).to(dtype)  # some beyond the support
+    y[[0, 1700, 3333, n - 1]] = float("nan")
+    edges = torch.linspace(-10.0, 10.0, k + 1, dtype=dtype)
+    z = torch.linspace(-10.0, 10.0, k, dtype=dtype)
+    q = torch.softmax(torch.randn(n, k, generator=g, dtype=dtype), -1)
+    r = (8 * torch.randn(n, generator=g)).to(dtype)
+    gamma, done = torch.tensor([0.99], dtype=dtype), (torch.rand(n, generator=g) < 0.1).to(dtype)
+    kernels = native._KERNELS[dtype]
+
+    def run(threads: int) -> list[Any]:
+        x, start = torch.empty(n, window + 1, dtype=dtype), torch.empty(n, dtype=torch.int64)
+        nans_e = kernels["gauss_edges"](
+            y.data_ptr(), n, edges.data_ptr(), k, window, 2.0, 1, -10.0, k / 20.0,
+            start.data_ptr(), x.data_ptr(), threads,
+        )  # fmt: skip
+        s2, w2 = torch.empty(n, dtype=torch.int64), torch.empty(n, 2, dtype=dtype)
+        nans_t = kernels["two_hot"](
+            y.data_ptr(), n, z.data_ptr(), k, 1, -10.0, (k - 1) / 20.0, None, 1.0,
+            s2.data_ptr(), w2.data_ptr(), None, threads,
+        )  # fmt: skip
+        out = torch.empty(n, k, dtype=dtype)
+        kernels["c51_project"](
+            q.data_ptr(), n, k, r.data_ptr(), gamma.data_ptr(), 0, done.data_ptr(),
+            z.data_ptr(), out.data_ptr(), threads,
+        )  # fmt: skip
+        return [nans_e, nans_t, x, start, s2, w2, out]
+
+    one, three = run(1), run(3)
+    assert one[:2] == three[:2] == [4, 4]
+    for a, b in zip(one[2:], three[2:], strict=True):
+        assert torch.equal(a.nan_to_num(7.0), b.nan_to_num(7.0))
 
 
 @pytest.mark.parametrize("name", sorted(EDGE_SETS))

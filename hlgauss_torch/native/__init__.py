@@ -43,7 +43,7 @@ from torch import Tensor
 
 __all__ = ["available", "info", "set_enabled"]
 
-_ABI_VERSION = 10
+_ABI_VERSION = 11
 _DIR = Path(__file__).resolve().parent
 #: Logits (rows x bins) per thread when the kernels share torch's OpenMP team: like ATen's
 #: own grain size, at least this many per thread and at most ``torch.get_num_threads()``
@@ -59,12 +59,13 @@ _P = ctypes.c_void_p
 _I64 = ctypes.c_int64
 _INT = ctypes.c_int
 _F64 = ctypes.c_double
-# pointers, sizes, then the target's kind, row factors and scale (see kernels.c)
+# pointers, sizes, then the target's kind, row factors and scale (see kernels.c); the last
+# argument of every row kernel is its number of threads
 _FWD_ARGS = [_P, _I64, _I64, _P, _P, _I64, _INT, _P, _F64, _P, _P, _INT]
-_EDGES_ARGS = [_P, _I64, _P, _I64, _I64, _F64, _INT, _F64, _F64, _P, _P]
+_EDGES_ARGS = [_P, _I64, _P, _I64, _I64, _F64, _INT, _F64, _F64, _P, _P, _INT]
 _DENSE_ARGS = [_P, _I64, _P, _I64, _I64, _F64, _INT, _F64, _F64, _P, _F64, _P]
-_TWO_HOT_ARGS = [_P, _I64, _P, _I64, _INT, _F64, _F64, _P, _F64, _P, _P, _P]
-_C51_ARGS = [_P, _I64, _I64, _P, _P, _INT, _P, _P, _P]
+_TWO_HOT_ARGS = [_P, _I64, _P, _I64, _INT, _F64, _F64, _P, _F64, _P, _P, _P, _INT]
+_C51_ARGS = [_P, _I64, _I64, _P, _P, _INT, _P, _P, _P, _INT]
 #: the entry points, ``hlg_<name>_f32`` and ``hlg_<name>_f64``: (return type, argument types)
 _SIGNATURES: dict[str, tuple[Any, list[Any]]] = {
     "ce_forward": (_F64, _FWD_ARGS),
@@ -222,11 +223,21 @@ def usable(logits: Tensor) -> bool:
     return usable_for(logits.device.type, logits.dtype)
 
 
-def _threads(numel: int) -> int:
-    """Threads for a kernel over ``numel`` logits (see :data:`OPENMP_GRAIN_LOGITS`)."""
+#: The target kernels' work per thread on the OpenMP team (they run serially without one),
+#: in each kernel's unit, from crossovers measured with 2 threads on the development VM:
+#: HL-Gauss standardised edges (rows x (window + 1)), Two-Hot rows, C51 probabilities (N x K).
+_TARGET_GRAIN = {"gauss_edges": 1 << 13, "two_hot": 1 << 10, "c51_project": 1 << 11}
+
+
+def _threads(work: int, grain: int = OPENMP_GRAIN_LOGITS) -> int:
+    """Threads for a kernel call: at most one per ``grain`` of ``work`` on the OpenMP team.
+
+    ``work`` counts logits for the cross-entropy (the default grain); with per-call threads
+    (no OpenMP team) it uses all of torch's threads from :data:`PTHREAD_MIN_LOGITS` logits.
+    """
     if _STATE.get("threads") == "openmp":
-        return max(1, min(torch.get_num_threads(), numel // OPENMP_GRAIN_LOGITS))
-    return torch.get_num_threads() if numel >= PTHREAD_MIN_LOGITS else 1
+        return max(1, min(torch.get_num_threads(), work // grain))
+    return torch.get_num_threads() if work >= PTHREAD_MIN_LOGITS else 1
 
 
 def _ptr(t: Tensor | None) -> int | None:
@@ -408,6 +419,7 @@ def hl_gauss_cross_entropy(
         inv_width,
         _ptr(start),
         x.data_ptr(),
+        _threads(x.numel(), _TARGET_GRAIN["gauss_edges"]),
     )
     x.erf_()
     out = _NativeCrossEntropy.apply(logits, start, x, _TARGET_ERF, rows, scale, per_row)
@@ -490,6 +502,7 @@ def two_hot_weights(
         _ptr(start),
         None if dense else w.data_ptr(),
         w.data_ptr() if dense else None,
+        _threads(n, _TARGET_GRAIN["two_hot"]),
     )
     return start, w, int(nans)
 
@@ -517,5 +530,6 @@ def categorical_projection(
         d.data_ptr(),
         z.data_ptr(),
         out.data_ptr(),
+        _threads(out.numel(), _TARGET_GRAIN["c51_project"]),
     )
     return out

@@ -51,6 +51,32 @@ HLG_API int hlg_set_openmp(void *parallel, void *thread_num, void *num_threads) 
     return 0;
 }
 
+/* The target kernels' rows over the OpenMP team (serially without one): `part` runs rows
+ * [r0, r1) of the call that `args` describes and returns its count of NaN targets. */
+typedef int64_t (*hlg_part_t)(const void *args, int64_t r0, int64_t r1);
+typedef struct {
+    hlg_part_t part;
+    const void *args;
+    int64_t n;
+    int64_t *counts;
+} hlg_rows_t;
+
+static void hlg_rows_job(void *arg) {
+    const hlg_rows_t *r = (const hlg_rows_t *)arg;
+    const int64_t t = hlg_omp_thread_num(), nt = hlg_omp_num_threads();
+    r->counts[t] = r->part(r->args, r->n * t / nt, r->n * (t + 1) / nt);
+}
+
+static int64_t hlg_for_rows(hlg_part_t part, const void *args, int64_t n, int nthreads) {
+    if (nthreads > 64) nthreads = 64;
+    if (!hlg_gomp_parallel || nthreads <= 1 || n < 2 * nthreads) return part(args, 0, n);
+    int64_t counts[64] = {0}, total = 0; /* a smaller team leaves slots at 0 */
+    hlg_rows_t r = {part, args, n, counts};
+    hlg_gomp_parallel(hlg_rows_job, &r, (unsigned)nthreads, 0);
+    for (int t = 0; t < nthreads; ++t) total += counts[t];
+    return total;
+}
+
 /* float32: GCC/Clang generic vectors as wide as the target's registers (16 lanes with AVX-512,
  * 8 with AVX, 4 with SSE2 or NEON), so the loops vectorise the same way at any -O level and
  * with no fast-math flags. The build compiles this file once per x86-64 level (hatch_build.py)
@@ -441,11 +467,26 @@ HLG_WINDOW_DOT(double, f64)
      * x[n, j] = (edges[start + j] - y) * c, c = 1 / (sigma sqrt 2), j = 0..window; the caller \
      * takes erf and passes x to the cross-entropy as HLG_TARGET_ERF. Returns the number of    \
      * NaN targets (their rows come out NaN). */                                               \
-    HLG_API int64_t hlg_gauss_edges_##SUF(const T *y, int64_t n, const T *edges, int64_t K,     \
-                                          int64_t window, double c, int uniform, double lo,    \
-                                          double inv_width, int64_t *start, T *x) {            \
+    typedef struct {                                                                           \
+        const T *y, *edges;                                                                    \
+        int64_t K, window;                                                                     \
+        double c;                                                                              \
+        int uniform;                                                                           \
+        double lo, inv_width;                                                                  \
+        int64_t *start;                                                                        \
+        T *x;                                                                                  \
+    } edges_args_##SUF;                                                                        \
+                                                                                               \
+    static int64_t gauss_edges_part_##SUF(const void *p, int64_t r0, int64_t r1) {             \
+        const edges_args_##SUF *a = (const edges_args_##SUF *)p;                               \
+        const T *y = a->y, *edges = a->edges;                                                  \
+        const int64_t K = a->K, window = a->window;                                            \
+        const double c = a->c, lo = a->lo, inv_width = a->inv_width;                           \
+        const int uniform = a->uniform;                                                        \
+        int64_t *start = a->start;                                                             \
+        T *x = a->x;                                                                           \
         int64_t nans = 0;                                                                      \
-        for (int64_t i = 0; i < n; ++i) {                                                      \
+        for (int64_t i = r0; i < r1; ++i) {                                                    \
             T v = y[i];                                                                        \
             nans += v != v;                                                                    \
             const int64_t s = gauss_row_##SUF(&v, edges, K, window, uniform, lo, inv_width);   \
@@ -454,6 +495,14 @@ HLG_WINDOW_DOT(double, f64)
             for (int64_t j = 0; j <= window; ++j) xr[j] = (edges[s + j] - v) * (T)c;           \
         }                                                                                      \
         return nans;                                                                           \
+    }                                                                                          \
+                                                                                               \
+    HLG_API int64_t hlg_gauss_edges_##SUF(const T *y, int64_t n, const T *edges, int64_t K,     \
+                                          int64_t window, double c, int uniform, double lo,    \
+                                          double inv_width, int64_t *start, T *x,              \
+                                          int nthreads) {                                      \
+        const edges_args_##SUF a = {y, edges, K, window, c, uniform, lo, inv_width, start, x};  \
+        return hlg_for_rows(gauss_edges_part_##SUF, &a, n, nthreads);                          \
     }                                                                                          \
                                                                                                \
     /* The whole clipped HL-Gauss target as dense weights for a small batch:                   \
@@ -506,12 +555,27 @@ HLG_SEARCH(double, f64)
  * dense (n, K) when it is not NULL. Uniform atoms (`uniform` != 0) locate the pair as
  * floor((y - z0) * inv_spacing), others by binary search. Returns the number of NaN targets. */
 #define HLG_TWO_HOT(T, SUF)                                                                    \
-    HLG_API int64_t hlg_two_hot_##SUF(const T *y, int64_t n, const T *z, int64_t K,            \
-                                      int uniform, double z0, double inv_spacing,              \
-                                      const T *rowf, double scale, int64_t *start, T *w,       \
-                                      T *dense) {                                              \
+    typedef struct {                                                                           \
+        const T *y, *z;                                                                        \
+        int64_t K;                                                                             \
+        int uniform;                                                                           \
+        double z0, inv_spacing;                                                                \
+        const T *rowf;                                                                         \
+        double scale;                                                                          \
+        int64_t *start;                                                                        \
+        T *w, *dense;                                                                          \
+    } two_hot_args_##SUF;                                                                      \
+                                                                                               \
+    static int64_t two_hot_part_##SUF(const void *p, int64_t r0, int64_t r1) {                 \
+        const two_hot_args_##SUF *a = (const two_hot_args_##SUF *)p;                           \
+        const T *y = a->y, *z = a->z, *rowf = a->rowf;                                         \
+        const int64_t K = a->K;                                                                \
+        const int uniform = a->uniform;                                                        \
+        const double z0 = a->z0, inv_spacing = a->inv_spacing, scale = a->scale;               \
+        int64_t *start = a->start;                                                             \
+        T *w = a->w, *dense = a->dense;                                                        \
         int64_t nans = 0;                                                                      \
-        for (int64_t i = 0; i < n; ++i) {                                                      \
+        for (int64_t i = r0; i < r1; ++i) {                                                    \
             const T v = y[i];                                                                  \
             nans += v != v;                                                                    \
             int64_t lo;                                                                        \
@@ -543,6 +607,15 @@ HLG_SEARCH(double, f64)
             }                                                                                  \
         }                                                                                      \
         return nans;                                                                           \
+    }                                                                                          \
+                                                                                               \
+    HLG_API int64_t hlg_two_hot_##SUF(const T *y, int64_t n, const T *z, int64_t K,            \
+                                      int uniform, double z0, double inv_spacing,              \
+                                      const T *rowf, double scale, int64_t *start, T *w,       \
+                                      T *dense, int nthreads) {                                \
+        const two_hot_args_##SUF a = {y, z, K, uniform, z0, inv_spacing, rowf, scale,          \
+                                      start, w, dense};                                        \
+        return hlg_for_rows(two_hot_part_##SUF, &a, n, nthreads);                              \
     }
 HLG_TWO_HOT(float, f32)
 HLG_TWO_HOT(double, f64)
@@ -555,10 +628,22 @@ HLG_TWO_HOT(double, f64)
  * by walking forward (O(K) per row); otherwise (or after a NaN) by a fresh walk from atom 0.
  * `gamma` holds n values when gamma_per_row, else one; out (n, K) is overwritten. */
 #define HLG_C51(T, SUF)                                                                        \
-    HLG_API void hlg_c51_project_##SUF(const T *q, int64_t n, int64_t K, const T *r,           \
-                                       const T *gamma, int gamma_per_row, const T *done,       \
-                                       const T *z, T *out) {                                   \
-        for (int64_t i = 0; i < n; ++i) {                                                      \
+    typedef struct {                                                                           \
+        const T *q;                                                                            \
+        int64_t K;                                                                             \
+        const T *r, *gamma;                                                                    \
+        int gamma_per_row;                                                                     \
+        const T *done, *z;                                                                     \
+        T *out;                                                                                \
+    } c51_args_##SUF;                                                                          \
+                                                                                               \
+    static int64_t c51_part_##SUF(const void *p, int64_t r0, int64_t r1) {                     \
+        const c51_args_##SUF *a = (const c51_args_##SUF *)p;                                   \
+        const T *q = a->q, *r = a->r, *gamma = a->gamma, *done = a->done, *z = a->z;           \
+        const int64_t K = a->K;                                                                \
+        const int gamma_per_row = a->gamma_per_row;                                            \
+        T *out = a->out;                                                                       \
+        for (int64_t i = r0; i < r1; ++i) {                                                    \
             const T *qi = q + i * K;                                                           \
             T *o = out + i * K;                                                                \
             memset(o, 0, (size_t)K * sizeof(T));                                               \
@@ -580,6 +665,14 @@ HLG_TWO_HOT(double, f64)
                 o[lo + 1] += qi[j] * frac;                                                     \
             }                                                                                  \
         }                                                                                      \
+        return 0;                                                                              \
+    }                                                                                          \
+                                                                                               \
+    HLG_API void hlg_c51_project_##SUF(const T *q, int64_t n, int64_t K, const T *r,           \
+                                       const T *gamma, int gamma_per_row, const T *done,       \
+                                       const T *z, T *out, int nthreads) {                     \
+        const c51_args_##SUF a = {q, K, r, gamma, gamma_per_row, done, z, out};                \
+        hlg_for_rows(c51_part_##SUF, &a, n, nthreads);                                         \
     }
 HLG_C51(float, f32)
 HLG_C51(double, f64)
@@ -588,7 +681,7 @@ HLG_ROW_KERNELS(float, f32, erff)
 HLG_ROW_KERNELS(double, f64, erf)
 
 /* ABI version: bump when a signature changes; the loader refuses a mismatch. */
-HLG_API int hlg_abi_version(void) { return 10; }
+HLG_API int hlg_abi_version(void) { return 11; }
 
 /* Vector width this build was compiled for (4, 8 or 16 float lanes). */
 HLG_API int hlg_lanes(void) { return W; }
