@@ -59,6 +59,30 @@ def test_loaded_when_required() -> None:
         assert info["threads"] == "openmp"  # sharing torch's OpenMP team
 
 
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="needs fork()")
+def test_a_forked_child_does_not_enter_the_parents_openmp_team() -> None:
+    """libgomp's team does not survive fork(); the child's kernels start their own threads."""
+    code = """
+import os, torch
+from hlgauss_torch import native
+torch.set_num_threads(2)
+n = 3 * native.OPENMP_GRAIN_LOGITS // 51 + 1
+logits, nw = torch.randn(n, 51), torch.full((n, 51), -1.0 / 51)
+parent = native.info()["threads"]
+native.cross_entropy(logits, None, nw, False)  # the parent's team runs
+pid = os.fork()
+if pid == 0:
+    ok = native.info()["threads"] == "pthreads"
+    native.cross_entropy(logits, None, nw, False)
+    os._exit(0 if ok else 3)
+print(parent, os.waitpid(pid, 0)[1])
+"""
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=60
+    )
+    assert out.stdout.split()[-1] == "0", out.stdout + out.stderr
+
+
 def test_openmp_sharing_can_be_turned_off() -> None:
     code = "from hlgauss_torch import native; print(native.info()['threads'])"
     env = dict(os.environ, HLGAUSS_NATIVE_OPENMP="0")

@@ -143,6 +143,18 @@ def _use_openmp(lib: Any) -> bool:
 
 
 _LIB, _STATE = _load()
+
+
+def _after_fork_in_child() -> None:
+    # GNU libgomp's team does not survive fork(): a forked child that enters a parallel region
+    # of the parent's runtime can hang. The child's kernels start their own threads instead.
+    if _LIB is not None and _STATE["threads"] == "openmp":
+        _LIB.hlg_set_openmp(None, None, None)
+        _STATE["threads"] = "pthreads"
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_after_fork_in_child)
 #: per dtype, the entry points by name (see kernels.c)
 _KERNELS: dict[torch.dtype, dict[str, Any]] = (
     {
