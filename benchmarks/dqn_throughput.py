@@ -19,9 +19,11 @@ Run: ``python -m benchmarks.dqn_throughput [--quick] [--rounds 5] [--steps 6000]
 from __future__ import annotations
 
 import argparse
+import json
 import random
 import statistics
 import time
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -70,12 +72,76 @@ def build(candidate: str, env_id: str, seed: int) -> Any:
     )
 
 
+def render(payload: dict[str, Any]) -> str:
+    """The Markdown report of a run; also adds its ``summary`` (ratios) to ``payload``."""
+    rows, rounds, steps = payload["runs"], payload["config"]["rounds"], payload["config"]["steps"]
+    lines = [
+        "# DQN training throughput (issue 4)",
+        "",
+        f"Env steps per second of `learn({steps})`, {rounds} alternating rounds, 1 thread; "
+        "median of per-round ratios to SB3 `DQN` (wall; CPU time in parentheses). "
+        "Higher is faster.",
+        "",
+        "| env | SB3 DQN steps/s | "
+        + " | ".join(CANDIDATES[1:])
+        + " | hl_gauss_fused / sb3_dqn_fused |",
+        "|---|---:|" + "---:|" * len(CANDIDATES),
+    ]
+    spread = [
+        "",
+        "Spread over rounds: lowest - highest per-round wall ratio (the machine is shared; a "
+        "wide spread means the medians above are uncertain by about as much).",
+        "",
+        "| env | " + " | ".join(CANDIDATES[1:]) + " | hl_gauss_fused / sb3_dqn_fused |",
+        "|---|" + "---:|" * len(CANDIDATES),
+    ]
+    summary: dict[str, Any] = {}
+    # (candidate, baseline, summary key): every candidate against SB3's defaults, then the
+    # fused pair like for like
+    comparisons = [(c, "sb3_dqn", c) for c in CANDIDATES[1:]]
+    comparisons.append(("hl_gauss_fused", "sb3_dqn_fused", "hl_gauss_fused_vs_sb3_dqn_fused"))
+    for env_id in payload["config"]["envs"]:
+        by_cand: dict[str, dict[int, dict[str, Any]]] = {}
+        for r in rows:
+            if r["env"] == env_id:
+                by_cand.setdefault(r["candidate"], {})[r["round"]] = r
+        cells, ranges = [], []
+        for cand, baseline, key in comparisons:
+            mine, base = by_cand[cand], by_cand[baseline]
+            walls = [base[k]["wall_s"] / r["wall_s"] for k, r in mine.items()]
+            wall = statistics.median(walls)
+            cpu = statistics.median(base[k]["cpu_s"] / r["cpu_s"] for k, r in mine.items())
+            summary.setdefault(env_id, {})[key] = {
+                "ratio_wall": wall,
+                "ratio_cpu": cpu,
+                "ratio_wall_min": min(walls),
+                "ratio_wall_max": max(walls),
+            }
+            cells.append(f"{wall:.2f} ({cpu:.2f})")
+            ranges.append(f"{min(walls):.2f} - {max(walls):.2f}")
+        sps = statistics.median(r["steps_per_s"] for r in by_cand["sb3_dqn"].values())
+        lines.append(f"| {env_id} | {sps:.0f} | " + " | ".join(cells) + " |")
+        spread.append(f"| {env_id} | " + " | ".join(ranges) + " |")
+    payload["summary"] = summary
+    return "\n".join(lines + spread) + "\n"
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--rounds", type=int, default=None)
     ap.add_argument("--steps", type=int, default=None)
+    ap.add_argument(
+        "--render", metavar="JSON", default=None, help="rewrite the report of a saved run"
+    )
     args = ap.parse_args(argv)
+    if args.render:
+        saved = json.loads(Path(args.render).read_text())
+        text = render(saved)
+        Path(args.render).with_suffix(".md").write_text(text)
+        Path(args.render).write_text(json.dumps(saved, indent=1))
+        print(text)
+        return
     quick = quick_mode(args.quick)
     rounds = args.rounds or (1 if quick else 5)
     steps = args.steps or (1_300 if quick else 6_000)
@@ -103,46 +169,14 @@ def main(argv: list[str] | None = None) -> None:
                     )
                 )
                 print(f"{env_id} round {rnd} {cand:9s} {steps / wall:7.0f} steps/s")
-    lines = [
-        "# DQN training throughput (issue 4)",
-        "",
-        f"Env steps per second of `learn({steps})`, {rounds} alternating rounds, 1 thread; "
-        "median of per-round ratios to SB3 `DQN` (wall; CPU time in parentheses). "
-        "Higher is faster.",
-        "",
-        "| env | SB3 DQN steps/s | "
-        + " | ".join(CANDIDATES[1:])
-        + " | hl_gauss_fused / sb3_dqn_fused |",
-        "|---|---:|" + "---:|" * len(CANDIDATES),
-    ]
-    summary: dict[str, Any] = {}
-    # (candidate, baseline, summary key): every candidate against SB3's defaults, then the
-    # fused pair like for like
-    comparisons = [(c, "sb3_dqn", c) for c in CANDIDATES[1:]]
-    comparisons.append(("hl_gauss_fused", "sb3_dqn_fused", "hl_gauss_fused_vs_sb3_dqn_fused"))
-    for env_id in ENVS:
-        by_cand: dict[str, dict[int, dict[str, Any]]] = {}
-        for r in rows:
-            if r["env"] == env_id:
-                by_cand.setdefault(r["candidate"], {})[r["round"]] = r
-        cells = []
-        for cand, baseline, key in comparisons:
-            mine, base = by_cand[cand], by_cand[baseline]
-            wall = statistics.median(base[k]["wall_s"] / r["wall_s"] for k, r in mine.items())
-            cpu = statistics.median(base[k]["cpu_s"] / r["cpu_s"] for k, r in mine.items())
-            summary.setdefault(env_id, {})[key] = {"ratio_wall": wall, "ratio_cpu": cpu}
-            cells.append(f"{wall:.2f} ({cpu:.2f})")
-        base = by_cand["sb3_dqn"]
-        sps = statistics.median(r["steps_per_s"] for r in base.values())
-        lines.append(f"| {env_id} | {sps:.0f} | " + " | ".join(cells) + " |")
     payload = {
         "config": {"rounds": rounds, "steps": steps, "envs": ENVS, "support": SUPPORT},
         "environment": environment(),
-        "summary": summary,
         "runs": rows,
     }
-    write_outputs("dqn_throughput", quick, payload, "\n".join(lines) + "\n")
-    print("\n".join(lines))
+    text = render(payload)
+    write_outputs("dqn_throughput", quick, payload, text)
+    print(text)
 
 
 if __name__ == "__main__":
