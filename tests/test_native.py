@@ -16,6 +16,7 @@ import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from torch import Tensor
 
 from hlgauss_torch import HLGaussLoss, TwoHotLoss, native
 from hlgauss_torch import functional as F
@@ -57,6 +58,36 @@ def test_loaded_when_required() -> None:
     assert info["library"].endswith(".so")
     if torch.backends.openmp.is_available() and os.environ.get("HLGAUSS_NATIVE_OPENMP") != "0":
         assert info["threads"] == "openmp"  # sharing torch's OpenMP team
+
+
+def test_concurrent_python_threads_get_correct_results() -> None:
+    """Several Python threads in the kernels at once (each leads its own OpenMP team)."""
+    import concurrent.futures
+
+    loss = HLGaussLoss(-10.0, 10.0, 101)
+    g = torch.Generator().manual_seed(4)
+    inputs = [
+        (torch.randn(2000, 101, generator=g), 25 * torch.rand(2000, generator=g) - 12.5)
+        for _ in range(4)
+    ]
+
+    def run(i: int) -> tuple[Tensor, Tensor]:
+        x = inputs[i][0].clone().requires_grad_()
+        out = loss(x, inputs[i][1])
+        (grad,) = torch.autograd.grad(out, x)
+        return out.detach(), grad
+
+    serial = [run(i) for i in range(4)]
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        with concurrent.futures.ThreadPoolExecutor(4) as pool:
+            parallel = list(pool.map(run, [0, 1, 2, 3] * 3))
+    finally:
+        torch.set_num_threads(threads)
+    for i, (out, grad) in enumerate(parallel):
+        torch.testing.assert_close(out, serial[i % 4][0], rtol=1e-6, atol=0)
+        assert torch.equal(grad, serial[i % 4][1])
 
 
 @pytest.mark.skipif(not hasattr(os, "fork"), reason="needs fork()")
