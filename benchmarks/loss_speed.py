@@ -626,10 +626,10 @@ def machine_info(device: torch.device) -> dict[str, Any]:
 GOAL_SHAPES_2_5X = ["(4096, 101)", "(65536, 101)", "(1024x18, 51)"]
 
 
-def evaluate_goals(res: dict[str, Any], candidate: str) -> list[dict[str, Any]]:
-    """Issue 4's goals for ``candidate``, from 1-thread wall-time ratios (reported, not tested)."""
+def evaluate_goals(res: dict[str, Any], candidate: str, threads: int = 1) -> list[dict[str, Any]]:
+    """Issue 4's goals for ``candidate`` from wall-time ratios at ``threads`` (never tested)."""
     goals: list[dict[str, Any]] = []
-    rows = [r for r in res["timings"] if r["family"] == "hl_gauss" and r["threads"] == 1]
+    rows = [r for r in res["timings"] if r["family"] == "hl_gauss" and r["threads"] == threads]
     mem = {
         (m["shape"], m["candidate"]): m["multiple"]
         for m in res["memory"]
@@ -696,7 +696,10 @@ def _fmt_ratio(c: dict[str, Any] | None, ref: str) -> str:
 
 def write_reports(res: dict[str, Any], out_dir: Path) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
-    res["goals"] = {c: evaluate_goals(res, c) for c in ("ours", "ours_novalidate", "ours_torch")}
+    cands = ("ours", "ours_novalidate", "ours_torch")
+    res["goals"] = {c: evaluate_goals(res, c) for c in cands}  # 1 thread, the issue's setting
+    counts = sorted({r["threads"] for r in res["timings"]})
+    res["goals_by_threads"] = {t: {c: evaluate_goals(res, c, t) for c in cands} for t in counts}
     tmp = out_dir / "loss_speed.json.tmp"
     tmp.write_text(json.dumps(res, indent=1, default=float))
     tmp.replace(out_dir / "loss_speed.json")
@@ -844,9 +847,11 @@ def markdown(res: dict[str, Any]) -> str:  # noqa: C901 - one flat report layout
                     + " |"
                 )
             lines.append("")
-    if res.get("goals"):
-        lines += ["## Issue 4 goals (1 thread, wall-time ratios; reported, never tested)", ""]
-        for cand, goals in res["goals"].items():
+    by_threads = res.get("goals_by_threads") or ({1: res["goals"]} if res.get("goals") else {})
+    for threads, goal_sets in by_threads.items():
+        plural = "thread" if int(threads) == 1 else "threads"
+        lines += [f"## Issue 4 goals ({threads} {plural}, wall-time ratios; never tested)", ""]
+        for cand, goals in goal_sets.items():
             if not goals:
                 continue
             met = sum(g["met"] for g in goals)
@@ -906,11 +911,18 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--shapes", default=None, help="labels to keep, ';'-separated")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
+    p.add_argument(
+        "--render", metavar="JSON", default=None, help="rewrite the reports of a saved run"
+    )
     return p.parse_args(argv)
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:  # noqa: C901 - linear script
     a = parse_args(argv)
+    if a.render:
+        saved = json.loads(Path(a.render).read_text())
+        write_reports(saved, Path(a.render).parent)
+        return saved
     if a.device == "auto":
         device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     else:
