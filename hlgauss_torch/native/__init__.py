@@ -22,8 +22,9 @@ variable ``HLGAUSS_NATIVE=0`` or :func:`set_enabled`, every loss uses the pure-P
 They are never used on other devices, for other dtypes, under ``torch.compile`` tracing or
 under ``torch.func`` transforms. Rows are split over threads only from
 :data:`OPENMP_GRAIN_LOGITS` logits per thread, on torch's own OpenMP threads (or, without a
-shared OpenMP runtime, from :data:`PTHREAD_MIN_LOGITS` logits on threads started per call).
-:func:`info` says which path is active and why.
+shared OpenMP runtime, with ``HLGAUSS_NATIVE_OPENMP=0`` or in a forked child, from
+:data:`PTHREAD_MIN_LOGITS` logits on threads started per call). :func:`info` says which path
+is active and why.
 
 Examples:
     >>> from hlgauss_torch import native
