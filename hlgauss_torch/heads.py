@@ -8,11 +8,12 @@ import torch
 from torch import Tensor, nn
 
 from . import functional as F
+from .support import _SupportModule
 
 __all__ = ["CategoricalHead"]
 
 
-class CategoricalHead(nn.Module):
+class CategoricalHead(_SupportModule):
     """Linear layer producing ``(*batch, n_outputs, K)`` logits, plus value and probabilities.
 
     Replaces the ``nn.Linear(in_features, n_outputs)`` that ends a regression or Q-network:
@@ -37,6 +38,7 @@ class CategoricalHead(nn.Module):
     """
 
     centers: Tensor
+    _support_buffers = ("centers",)
 
     def __init__(
         self,

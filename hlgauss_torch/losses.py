@@ -15,11 +15,18 @@ import math
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from torch import Tensor, nn
+from torch import Tensor
 
 from . import functional as F
 from .functional import NanPolicy, OutOfRange, Reduction
-from .support import bin_centers, check_range, uniform_edges, uniform_locations, validate_support
+from .support import (
+    _SupportModule,
+    bin_centers,
+    check_range,
+    uniform_edges,
+    uniform_locations,
+    validate_support,
+)
 
 __all__ = ["C51Loss", "CategoricalProjection", "HLGaussLoss", "TwoHotLoss"]
 
@@ -60,11 +67,12 @@ def _refresh_after_load(module: _CategoricalLoss, incompatible_keys: Any) -> Non
     module._refresh()
 
 
-class _CategoricalLoss(nn.Module):
+class _CategoricalLoss(_SupportModule):
     """Shared readout, buffers and validation for the categorical losses."""
 
     support: Tensor
     centers: Tensor
+    _support_buffers = ("support", "centers")
 
     def __init__(self, reduction: Reduction) -> None:
         super().__init__()
@@ -348,7 +356,7 @@ class TwoHotLoss(_CategoricalLoss):
         )
 
 
-class CategoricalProjection(nn.Module):
+class CategoricalProjection(_SupportModule):
     """C51's categorical projection of the distributional Bellman target (paper §3.2, eq. 3.4).
 
     Args:
@@ -369,6 +377,7 @@ class CategoricalProjection(nn.Module):
     """
 
     atoms: Tensor
+    _support_buffers = ("atoms",)
 
     def __init__(
         self,

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -234,3 +235,28 @@ def padded_range(
     width = (max_value - min_value) / usable
     margin = n_sigma * sigma_ratio * width
     return round(min_value - margin, 9), round(max_value + margin, 9)
+
+
+class _SupportModule(torch.nn.Module):
+    """A module whose support buffers keep at least float32 under ``.half()`` and friends.
+
+    ``model.half()`` or ``model.to(torch.bfloat16)`` casts every floating-point buffer. For a
+    support that would round the bin edges, centres or atoms (bfloat16 keeps 3 significant
+    digits: 9.602 becomes 9.625), silently changing targets and readouts, while the losses
+    compute in float32 anyway. The buffers named in ``_support_buffers`` therefore follow
+    device moves and casts to float32 or wider, but keep their values and dtype when cast to
+    a narrower float.
+    """
+
+    _support_buffers: tuple[str, ...] = ()
+
+    def _apply(self, fn: Any, recurse: bool = True) -> Any:
+        kept = {n: self._buffers[n] for n in self._support_buffers if n in self._buffers}
+        out = super()._apply(fn, recurse)
+        for name, old in kept.items():
+            new = self._buffers[name]
+            if old is None or new is None or new.dtype == old.dtype:
+                continue
+            if new.dtype.is_floating_point and new.dtype.itemsize < 4:
+                self._buffers[name] = old.to(device=new.device)
+        return out

@@ -43,10 +43,29 @@ def test_constants_are_buffers(loss: torch.nn.Module) -> None:
     assert list(loss.parameters()) == []
     d = copy.deepcopy(loss).double()
     assert all(b.dtype == torch.float64 for b in d.buffers())
-    h = copy.deepcopy(loss).half()
-    assert all(b.dtype == torch.float16 for b in h.buffers())
     m = copy.deepcopy(loss).to("meta")
     assert all(b.device.type == "meta" for b in m.buffers())
+
+
+@pytest.mark.parametrize("cast", [torch.float16, torch.bfloat16])
+@pytest.mark.parametrize(
+    "module",
+    [
+        *_losses(),
+        CategoricalProjection(-5.0, 5.3, K),
+        CategoricalHead(4, torch.linspace(-5, 5.3, K)),
+    ],
+    ids=lambda m: type(m).__name__,
+)
+def test_narrow_casts_keep_the_support_exact(module: torch.nn.Module, cast: torch.dtype) -> None:
+    """``.half()``/``.to(bfloat16)`` on a model must not round the bins (a silent wrong loss)."""
+    before = {n: b.clone() for n, b in module.named_buffers()}
+    narrow = copy.deepcopy(module).to(cast)
+    for name, buf in narrow.named_buffers():
+        assert buf.dtype == before[name].dtype and torch.equal(buf, before[name])
+    moved = copy.deepcopy(module).to(cast).to("meta")  # device moves still apply
+    assert all(b.device.type == "meta" for b in moved.buffers())
+    assert all(p.dtype == cast for p in narrow.parameters())  # a head's weights do get cast
 
 
 def test_projection_atoms_are_a_buffer() -> None:
@@ -116,6 +135,8 @@ def test_half_module_still_works() -> None:
         out = h(logits, t.half())
         assert out.dtype == torch.float32 and torch.isfinite(out)
         assert h.value(logits).dtype == torch.float32
+        # the same loss as the float32 module on the same (rounded) inputs
+        torch.testing.assert_close(out, loss(logits.float(), t.half().float()))
 
 
 # ------------------------------------------------------------------------------------------
