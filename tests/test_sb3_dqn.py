@@ -402,3 +402,11 @@ def test_hlgauss_dqn_learns_cartpole() -> None:
     model.learn(8_000)
     mean, _ = evaluate_policy(model, Monitor(gym.make("CartPole-v1")), n_eval_episodes=10)
     assert mean > 80, mean
+
+
+def test_a_narrow_cast_keeps_the_centres_exact() -> None:
+    model = tiny_dqn(v_max=50.3)
+    before = model.q_net.centers.clone()
+    model.policy.to(th.bfloat16)
+    for net in (model.q_net, model.q_net_target):
+        assert net.centers.dtype == th.float32 and th.equal(net.centers, before)

@@ -202,3 +202,12 @@ def test_callbacks_evaluate_policy_progress_bar_and_tensorboard(tmp_path: Any) -
     model = tiny_ppo(tensorboard_log=str(tmp_path))
     model.learn(64, tb_log_name="ppo")
     assert list(tmp_path.glob("ppo_*/events.out.tfevents.*"))
+
+
+def test_a_narrow_cast_keeps_the_centres_exact() -> None:
+    model = tiny_ppo(v_max=50.3)
+    head = model.policy.value_net
+    before = head.centers.clone()
+    model.policy.half()
+    assert head.centers.dtype == th.float32 and th.equal(head.centers, before)
+    assert head.linear.weight.dtype == th.float16

@@ -100,3 +100,12 @@ def test_cnn_policy_learns_on_an_image_env() -> None:
     obs = env.observation_space.sample()
     action, _ = model.predict(obs, deterministic=True)
     assert env.action_space.contains(action)
+
+
+def test_a_narrow_cast_keeps_the_centres_exact() -> None:
+    model = tiny_sac()
+    before = model.critic.centers.clone()
+    model.policy.half()
+    assert model.critic.centers.dtype == before.dtype and bool(
+        (model.critic.centers == before).all()
+    )

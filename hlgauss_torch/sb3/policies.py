@@ -37,7 +37,7 @@ from stable_baselines3.dqn.policies import DQNPolicy, QNetwork
 from torch import nn
 
 from .. import functional as F
-from ..support import bin_centers, check_range, uniform_edges, uniform_locations
+from ..support import _SupportModule, bin_centers, check_range, uniform_edges, uniform_locations
 
 __all__ = [
     "CategoricalActorCriticCnnPolicy",
@@ -200,7 +200,7 @@ def default_cnn_extractor(
 # --------------------------------------------------------------------------------------------
 
 
-class CategoricalQNetwork(QNetwork):
+class CategoricalQNetwork(_SupportModule, QNetwork):
     """Q-network whose last layer outputs ``K`` logits per action.
 
     A subclass of SB3's ``QNetwork``: features extractor, then an MLP with ``net_arch`` hidden
@@ -243,6 +243,7 @@ class CategoricalQNetwork(QNetwork):
     """
 
     centers: th.Tensor
+    _support_buffers = ("centers",)
 
     def __init__(
         self,
@@ -534,7 +535,7 @@ class CategoricalMultiInputPolicy(CategoricalDQNPolicy):
 # --------------------------------------------------------------------------------------------
 
 
-class CategoricalValueHead(nn.Module):
+class CategoricalValueHead(_SupportModule):
     """Value head with ``K`` logits whose ``forward`` returns the expected value ``(B, 1)``.
 
     Replaces SB3's ``value_net = nn.Linear(latent_dim_vf, 1)``: SB3 code calling
@@ -560,6 +561,7 @@ class CategoricalValueHead(nn.Module):
     """
 
     centers: th.Tensor
+    _support_buffers = ("centers",)
 
     def __init__(self, in_features: int, centers: th.Tensor) -> None:
         super().__init__()

@@ -24,6 +24,7 @@ from torch import nn
 
 from .. import functional as F
 from ..losses import HLGaussLoss
+from ..support import _SupportModule
 from .common import DEFAULT_SIGMA_RATIO, check_sigma, resolve_support
 from .policies import _check_head_args, default_cnn_extractor, make_centers
 
@@ -38,7 +39,7 @@ __all__ = [
 SelfHLGaussSAC = TypeVar("SelfHLGaussSAC", bound="HLGaussSAC")
 
 
-class CategoricalContinuousCritic(ContinuousCritic):
+class CategoricalContinuousCritic(_SupportModule, ContinuousCritic):
     """SB3's ``ContinuousCritic`` whose ``n_critics`` Q-networks output ``K`` logits each.
 
     ``forward`` and ``q1_forward`` return expected Q-values ``(B, 1)`` (a tuple of one per
@@ -73,6 +74,7 @@ class CategoricalContinuousCritic(ContinuousCritic):
     """
 
     centers: th.Tensor
+    _support_buffers = ("centers",)
 
     def __init__(
         self,
