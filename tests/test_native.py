@@ -7,6 +7,7 @@ test_module_behaviour) run once per backend; this module tests the kernel itself
 
 from __future__ import annotations
 
+import math
 import os
 import subprocess
 import sys
@@ -386,6 +387,24 @@ def test_hl_gauss_target_kernels_match_the_torch_path(name: str, dtype: torch.dt
     torch.testing.assert_close(dense, p[:-1], rtol=0, atol=tol)
 
 
+def test_vector_erf_is_as_accurate_as_pytorchs() -> None:
+    """The kernels' float32 erf against float64 over [-6, 6], ends, zeros, inf and NaN."""
+    lib = native._LIB
+    lib.hlg_erf_f32.restype, lib.hlg_erf_f32.argtypes = None, [native._P, native._I64, native._P]
+    grid = torch.linspace(-6.0, 6.0, 1_200_001, dtype=torch.float64)
+    special = torch.tensor([0.0, -0.0, 1e-30, -1e-30, 1e-45, 0.875, -0.875, 3.92, 4.0, -4.0])
+    x = torch.cat([grid.float(), special, torch.tensor([math.inf, -math.inf, math.nan])])
+    out = torch.empty_like(x)
+    lib.hlg_erf_f32(x.data_ptr(), x.numel(), out.data_ptr())
+    n = x.numel() - 3
+    ref = torch.special.erf(x[:n].double())
+    err = (out[:n].double() - ref).abs().max().item()
+    torch_err = (torch.special.erf(x[:n]).double() - ref).abs().max().item()
+    assert err < 1e-7, (err, torch_err)  # 5.8e-8 with FMA (AVX2, AVX-512), 8.7e-8 without
+    assert out[-3].item() == 1.0 and out[-2].item() == -1.0 and math.isnan(out[-1].item())
+    assert (out[:n].abs() <= 1).all() and torch.equal(out[:n].sign(), x[:n].sign())
+
+
 @pytest.mark.skipif(
     native.info()["threads"] != "openmp", reason="target kernels use threads only with OpenMP"
 )
@@ -518,6 +537,7 @@ def test_every_built_variant_matches_the_reference() -> None:
     ref = _ref(logits, start, nw, per_row=True)
     x64 = logits.double().requires_grad_()
     (ref_grad,) = torch.autograd.grad(_ref(x64, start, nw, per_row=True).sum(), x64)
+    grid = torch.linspace(-5.0, 5.0, 200_001)
     for path in variants:
         lib = ctypes.CDLL(str(path))
         fwd = lib.hlg_ce_forward_f32
@@ -529,3 +549,9 @@ def test_every_built_variant_matches_the_reference() -> None:
         )  # fmt: skip
         torch.testing.assert_close(rows.double(), ref, rtol=2e-6, atol=1e-5, msg=path.name)
         torch.testing.assert_close(grad.double(), ref_grad, rtol=1e-6, atol=1e-7, msg=path.name)
+        erf = lib.hlg_erf_f32  # each build's vector erf (with and without FMA)
+        erf.restype, erf.argtypes = None, [native._P, native._I64, native._P]
+        out = torch.empty_like(grid)
+        erf(grid.data_ptr(), grid.numel(), out.data_ptr())
+        err = (out.double() - torch.special.erf(grid.double())).abs().max().item()
+        assert err < 1e-7, (path.name, err)

@@ -44,7 +44,7 @@ from torch import Tensor
 
 __all__ = ["available", "info", "set_enabled"]
 
-_ABI_VERSION = 11
+_ABI_VERSION = 12
 _DIR = Path(__file__).resolve().parent
 #: Logits (rows x bins) per thread when the kernels share torch's OpenMP team: like ATen's
 #: own grain size, at least this many per thread and at most ``torch.get_num_threads()``

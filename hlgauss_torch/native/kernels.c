@@ -123,6 +123,67 @@ HLG_INLINE vf vexp(vf x) {
     return vsel(under, vsplat(0.0f), p * (vf)bits);
 }
 
+/* erf, about 7e-8 absolute error (glibc's erff: 5e-8, PyTorch's: 6e-8), NaN stays NaN. For
+ * |x| <= 0.875: x c0 + x S(x^2), c0 = 2 / sqrt(pi) rounded to float32 and S a polynomial that
+ * also carries c0's rounding error (so the leading term is rounded once); beyond: 1 - exp(-x^2)
+ * Q(1/|x|), Q a polynomial for the scaled complement exp(x^2) erfc(x) on [0.875, 4]; +-1 from
+ * |x| = 4 (erf rounds to 1 in float32 from 3.92). Least-squares fits on Chebyshev nodes, made
+ * for this file; tests/test_native.py checks the error against float64 over [-6, 6]. */
+HLG_INLINE vf verf(vf x) {
+    const vi neg = x < 0;
+    const vf a = vsel(neg, -x, x), a2 = a * a;
+    vf s = 8.735642768442631e-05f * a2 - 0.0008225388010032475f;
+    s = s * a2 + 0.005208029877394438f;
+    s = s * a2 - 0.026862123981118202f;
+    s = s * a2 + 0.11283743381500244f;
+    s = s * a2 - 0.37612637877464294f;
+    s = s * a2 - 5.872997022038362e-08f;
+    const vf small = a * 1.128379225730896f + a * s;
+    const vf ac = vsel(a > 4.0f, vsplat(4.0f), vmax(a, vsplat(0.875f)));
+    const vf t = (1.0f / ac - 0.6964285969734192f) * 2.240000009536743f;
+    vf q = 2.4475721147609875e-06f * t - 5.59551699552685e-06f;
+    q = q * t + 1.3162132290744921e-06f;
+    q = q * t + 1.6246400264208205e-05f;
+    q = q * t - 7.572741742478684e-05f;
+    q = q * t + 0.0002476694353390485f;
+    q = q * t - 0.0005513693322427571f;
+    q = q * t + 0.0003787646710406989f;
+    q = q * t + 0.0042998348362743855f;
+    q = q * t - 0.0323774516582489f;
+    q = q * t + 0.15997956693172455f;
+    q = q * t + 0.33239588141441345f;
+    const vf large = 1.0f - vexp(-(ac * ac)) * q;
+    vf r = vsel(a <= 0.875f, small, large);
+    r = vsel(a >= 4.0f, vsplat(1.0f), r); /* also +-inf; NaN fails every comparison */
+    return vsel(neg, -r, r);
+}
+
+/* out[j] = erf((e[j] - v) c) for j < n: the standardised edges of one HL-Gauss row */
+HLG_INLINE void erf_edges_f32(const float *e, int64_t n, float v, float c, float *out) {
+    int64_t j = 0;
+    for (; j + W <= n; j += W) {
+        const vf r = verf((vload(e + j) - v) * c);
+        memcpy(out + j, &r, sizeof r);
+    }
+    if (j < n) { /* the tail through a zero-padded copy: no reads or writes past the arrays */
+        float buf[W] = {0};
+        memcpy(buf, e + j, (size_t)(n - j) * sizeof(float));
+        const vf r = verf((vload(buf) - v) * c);
+        memcpy(out + j, &r, (size_t)(n - j) * sizeof(float));
+    }
+}
+HLG_INLINE void erf_edges_f64(const double *e, int64_t n, double v, double c, double *out) {
+    for (int64_t j = 0; j < n; ++j) out[j] = erf((e[j] - v) * c);
+}
+
+/* out[i] = erf(x[i]) with the vector erf above (for tests and benchmarks) */
+HLG_API void hlg_erf_f32(const float *x, int64_t n, float *out) {
+    for (int64_t i = 0; i < n; i += 64) {
+        const int64_t m = n - i < 64 ? n - i : 64;
+        erf_edges_f32(x + i, m, 0.0f, 1.0f, out + i);
+    }
+}
+
 /* horizontal sum and max as trees of half-width steps (a scalar loop over the lanes is one
  * long dependency chain, which dominates short rows) */
 #if defined(__has_builtin)
@@ -316,7 +377,7 @@ HLG_WINDOW_DOT(double, f64)
 #define HLG_TARGET_WEIGHTS 0
 #define HLG_TARGET_ERF 1
 
-#define HLG_ROW_KERNELS(T, SUF, ERF)                                                           \
+#define HLG_ROW_KERNELS(T, SUF)                                                           \
     typedef struct {                                                                           \
         const T *logits;                                                                       \
         int64_t K;                                                                             \
@@ -521,11 +582,18 @@ HLG_WINDOW_DOT(double, f64)
             const int64_t s = gauss_row_##SUF(&v, edges, K, window, uniform, lo, inv_width);   \
             T *out = nw + i * K;                                                               \
             memset(out, 0, (size_t)K * sizeof(T));                                             \
-            T prev = ERF((edges[s] - v) * (T)c), first = prev;                                 \
-            for (int64_t j = 0; j < window; ++j) {                                             \
-                const T cur = ERF((edges[s + j + 1] - v) * (T)c);                              \
-                out[s + j] = cur - prev;                                                       \
-                prev = cur;                                                                    \
+            T eb[64], first = 0, prev = 0; /* erf of the window's edges, 64 at a time */       \
+            for (int64_t j0 = 0; j0 <= window; j0 += 64) {                                     \
+                const int64_t m = window + 1 - j0 < 64 ? window + 1 - j0 : 64;                 \
+                erf_edges_##SUF(edges + s + j0, m, v, (T)c, eb);                               \
+                for (int64_t j = 0; j < m; ++j) {                                              \
+                    if (j0 + j == 0) {                                                         \
+                        first = prev = eb[0];                                                  \
+                        continue;                                                              \
+                    }                                                                          \
+                    out[s + j0 + j - 1] = eb[j] - prev;                                        \
+                    prev = eb[j];                                                              \
+                }                                                                              \
             }                                                                                  \
             const T f = -(rowf ? rowf[i] : (T)scale) / (prev - first);                         \
             for (int64_t j = 0; j < window; ++j) out[s + j] *= f;                              \
@@ -677,11 +745,11 @@ HLG_TWO_HOT(double, f64)
 HLG_C51(float, f32)
 HLG_C51(double, f64)
 
-HLG_ROW_KERNELS(float, f32, erff)
-HLG_ROW_KERNELS(double, f64, erf)
+HLG_ROW_KERNELS(float, f32)
+HLG_ROW_KERNELS(double, f64)
 
 /* ABI version: bump when a signature changes; the loader refuses a mismatch. */
-HLG_API int hlg_abi_version(void) { return 11; }
+HLG_API int hlg_abi_version(void) { return 12; }
 
 /* Vector width this build was compiled for (4, 8 or 16 float lanes). */
 HLG_API int hlg_lanes(void) { return W; }
