@@ -156,6 +156,7 @@ def _after_fork_in_child() -> None:
 
 if hasattr(os, "register_at_fork"):
     os.register_at_fork(after_in_child=_after_fork_in_child)
+
 #: per dtype, the entry points by name (see kernels.c)
 _KERNELS: dict[torch.dtype, dict[str, Any]] = (
     {

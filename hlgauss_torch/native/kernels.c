@@ -123,7 +123,8 @@ HLG_INLINE vf vexp(vf x) {
     return vsel(under, vsplat(0.0f), p * (vf)bits);
 }
 
-/* erf, about 7e-8 absolute error (glibc's erff: 5e-8, PyTorch's: 6e-8), NaN stays NaN. For
+/* erf with at most 5.8e-8 absolute error where FMA contracts the polynomials (AVX2, AVX-512
+ * builds) and 8.7e-8 without (glibc's erff: 5e-8, PyTorch's: 6e-8); NaN stays NaN. For
  * |x| <= 0.875: x c0 + x S(x^2), c0 = 2 / sqrt(pi) rounded to float32 and S a polynomial that
  * also carries c0's rounding error (so the leading term is rounded once); beyond: 1 - exp(-x^2)
  * Q(1/|x|), Q a polynomial for the scaled complement exp(x^2) erfc(x) on [0.875, 4]; +-1 from
