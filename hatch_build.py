@@ -70,13 +70,18 @@ def build_native(out_dir: Path = NATIVE, verbose: bool = True) -> list[Path]:
     made: list[Path] = []
     for name, extra in levels:
         out = out_dir / f"_kernels_{name}.so"
-        cmd = [*cc.split(), *FLAGS, *extra, str(SOURCE), "-o", str(out), "-lm"]
+        # built beside and renamed over the old file, so a process that has the old build
+        # loaded keeps its (unlinked) copy intact
+        tmp = out.with_suffix(".so.tmp")
+        cmd = [*cc.split(), *FLAGS, *extra, str(SOURCE), "-o", str(tmp), "-lm"]
         proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
         if proc.returncode != 0:
+            tmp.unlink(missing_ok=True)
             say(f"{name} build failed ({' '.join(cmd)}):\n{proc.stderr.strip()}")
             if not made:  # without the baseline nothing can load
                 return []
             continue
+        os.replace(tmp, out)
         made.append(out)
     say(f"built {', '.join(p.name for p in made)} with {cc}")
     return made
