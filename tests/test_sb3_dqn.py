@@ -210,7 +210,8 @@ def test_loss_matches_reference(loss: str, double_q: bool) -> None:
     th.testing.assert_close(current, logits.detach())
     assert oos == pytest.approx(((target < 0) | (target > 50)).float().mean().item())
     probs = logits.softmax(-1)
-    assert entropy == pytest.approx(-(probs * probs.log()).sum(-1).mean().item(), rel=1e-5)
+    ref_entropy = -(probs * probs.log()).sum(-1).mean().item()
+    assert entropy == pytest.approx(ref_entropy, rel=1.3e-6, abs=1e-5)  # assert_close's float32
 
 
 def test_diagnostics_are_means_over_the_train_call() -> None:
@@ -223,7 +224,9 @@ def test_diagnostics_are_means_over_the_train_call() -> None:
     assert mean_loss == pytest.approx(2.0)
     assert oos == pytest.approx(3 / 6)  # -1, 60 and 51 lie outside [0, 50]
     probs = th.cat(logits).softmax(-1)
-    assert entropy == pytest.approx(-(probs * probs.log()).sum(-1).mean().item(), rel=1e-5)
+    assert entropy == pytest.approx(
+        -(probs * probs.log()).sum(-1).mean().item(), rel=1.3e-6, abs=1e-5
+    )
     scalar = tiny_dqn(loss="mse", num_bins=21)
     assert scalar._diagnostics(losses, targets, [])[2] == 0.0
 
