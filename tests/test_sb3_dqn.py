@@ -18,6 +18,7 @@ from stable_baselines3.common.monitor import Monitor
 from test_sb3_common import DictEnv, collecting_logger
 
 from hlgauss_torch import C51Loss, HLGaussLoss, TwoHotLoss
+from hlgauss_torch import functional as F
 from hlgauss_torch.sb3 import (
     LOSSES,
     CategoricalQNetwork,
@@ -26,6 +27,7 @@ from hlgauss_torch.sb3 import (
     cartpole_dqn_kwargs,
     register_minatar_envs,
 )
+from hlgauss_torch.sb3 import dqn as dqn_module
 
 CATEGORICAL = ["hl_gauss", "two_hot", "c51", "mse_categorical"]
 TINY: dict[str, Any] = dict(learning_starts=40, batch_size=16, buffer_size=1000, train_freq=4)
@@ -183,7 +185,8 @@ def test_loss_matches_reference(loss: str, double_q: bool) -> None:
     discounts = 0.99 ** th.randint(1, 4, (b, 1), generator=gen).float()  # n-step discounts
     got, target_q, current = model._loss(obs, actions, next_obs, rewards, dones, discounts)
     assert current is not None
-    _, oos, entropy = model._diagnostics([got.detach()], [target_q], [current])
+    entropy_sum = F.categorical_entropy(current).sum()
+    _, oos, entropy = model._diagnostics([got.detach()], [target_q], [entropy_sum])
 
     centers = model.q_net.centers
     with th.no_grad():
@@ -220,7 +223,8 @@ def test_diagnostics_are_means_over_the_train_call() -> None:
     losses = [th.tensor(1.0), th.tensor(3.0)]
     targets = [th.tensor([[-1.0], [10.0]]), th.tensor([[20.0], [60.0], [51.0], [0.0]])]
     logits = [th.randn(2, 21, generator=gen), th.randn(4, 21, generator=gen)]
-    mean_loss, oos, entropy = model._diagnostics(losses, targets, logits)
+    sums = [F.categorical_entropy(x).sum() for x in logits]
+    mean_loss, oos, entropy = model._diagnostics(losses, targets, sums)
     assert mean_loss == pytest.approx(2.0)
     assert oos == pytest.approx(3 / 6)  # -1, 60 and 51 lie outside [0, 50]
     probs = th.cat(logits).softmax(-1)
@@ -229,6 +233,27 @@ def test_diagnostics_are_means_over_the_train_call() -> None:
     )
     scalar = tiny_dqn(loss="mse", num_bins=21)
     assert scalar._diagnostics(losses, targets, [])[2] == 0.0
+
+
+def test_many_gradient_steps_log_the_mean_entropy(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Past the chunk of steps whose logits are kept, the logged entropy is still the mean."""
+    model = tiny_dqn(loss="hl_gauss")
+    model.learn(100)  # fill the buffer
+    seen: list[th.Tensor] = []
+    original = model._loss
+
+    def spy(*args: Any) -> Any:
+        out = original(*args)
+        seen.append(out[2])
+        return out
+
+    monkeypatch.setattr(model, "_loss", spy)
+    th.manual_seed(0)
+    model.train(gradient_steps=dqn_module._ENTROPY_CHUNK + 6, batch_size=8)
+    expected = F.categorical_entropy(th.cat(seen)).mean().item()
+    logged = model.logger.name_to_value["train/q_entropy"]
+    assert len(seen) == dqn_module._ENTROPY_CHUNK + 6
+    assert logged == pytest.approx(expected, rel=1.3e-6, abs=1e-5)
 
 
 def test_huber_reproduces_sb3_dqn_exactly() -> None:

@@ -25,6 +25,9 @@ from .policies import (
 
 __all__ = ["LOSSES", "DQNLoss", "HLGaussDQN"]
 
+#: Gradient steps whose logits ``train()`` keeps before reducing their entropy (bounds memory).
+_ENTROPY_CHUNK = 64
+
 SelfHLGaussDQN = TypeVar("SelfHLGaussDQN", bound="HLGaussDQN")
 
 DQNLoss = Literal["hl_gauss", "two_hot", "c51", "mse", "huber", "mse_categorical"]
@@ -267,11 +270,12 @@ class HLGaussDQN(DQN):
         """Runs ``gradient_steps`` updates on minibatches of ``batch_size`` replay samples."""
         self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
-        # The diagnostics' inputs are kept (detached) and reduced once after the loop, in a
-        # few batched ops rather than a few small ops per step, with one host sync.
+        # The diagnostics' inputs are kept (detached) and reduced in batches of steps, in a few
+        # ops rather than a few small ops per step, with one host sync after the loop.
         losses: list[th.Tensor] = []
         targets: list[th.Tensor] = []
         predictions: list[th.Tensor] = []
+        entropy_sums: list[th.Tensor] = []
         for _ in range(gradient_steps):
             replay_data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
             # For n-step replay, discounts are gamma ** n (fewer steps at episode ends).
@@ -292,19 +296,24 @@ class HLGaussDQN(DQN):
             targets.append(target_q)
             if current_logits is not None:
                 predictions.append(current_logits)
+                if len(predictions) == _ENTROPY_CHUNK:  # bounds the logits kept
+                    entropy_sums.append(F.categorical_entropy(th.cat(predictions)).sum())
+                    predictions = []
+        if predictions:
+            entropy_sums.append(F.categorical_entropy(th.cat(predictions)).sum())
 
         self._n_updates += gradient_steps
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         if not losses:
             return
-        mean_loss, oos, q_entropy = self._diagnostics(losses, targets, predictions)
+        mean_loss, oos, q_entropy = self._diagnostics(losses, targets, entropy_sums)
         self.logger.record("train/loss", mean_loss)
         self.logger.record("train/target_out_of_support", oos)
         if self.q_net.is_categorical:
             self.logger.record("train/q_entropy", q_entropy)
 
     def _diagnostics(
-        self, losses: list[th.Tensor], targets: list[th.Tensor], predictions: list[th.Tensor]
+        self, losses: list[th.Tensor], targets: list[th.Tensor], entropy_sums: list[th.Tensor]
     ) -> tuple[float, float, float]:
         """Loss, out-of-support fraction and entropy, as means over a :meth:`train` call.
 
@@ -314,13 +323,13 @@ class HLGaussDQN(DQN):
         Args:
             losses: One 0-d loss per gradient step.
             targets: One ``(B, 1)`` TD target per step.
-            predictions: One detached ``(B, K)`` batch of logits (taken actions) per step, or
-                none for a scalar head.
+            entropy_sums: Sums over the taken actions' predicted distributions of their
+                entropy, one per batch of steps; empty for a scalar head.
         """
         target_q = th.cat(targets)
         entropy = (
-            F.categorical_entropy(th.cat(predictions)).mean()
-            if predictions
+            th.stack(entropy_sums).sum() / target_q.shape[0]
+            if entropy_sums
             else target_q.new_zeros(())
         )
         oos = F.out_of_support_fraction(target_q, self.v_min, self.v_max)
