@@ -159,6 +159,13 @@ def _flat_logits(logits: Tensor, num_bins: int, dtype: torch.dtype, mask: Tensor
     return torch.where(mask.reshape(-1, 1), flat, zero)
 
 
+def _flat_target(target: Tensor, dtype: torch.dtype) -> Tensor:
+    """``(N,)`` targets in ``dtype``; a 1-D target of that dtype as it is (no op per call)."""
+    if target.ndim == 1 and target.dtype == dtype:
+        return target
+    return target.reshape(-1).to(dtype)
+
+
 def _weigh_and_mask(loss: Tensor, weight: Tensor | None, mask: Tensor | None) -> Tensor:
     """Per-element ``weight * loss``, exactly 0 where ``mask`` is False (``where``, not ``*``)."""
     if weight is not None:
@@ -599,7 +606,7 @@ def hl_gauss_loss(
     )
     with _no_autocast(logits.device.type):
         flat = _flat_logits(logits, num_bins, dtype, mask)
-        t = target.reshape(-1).to(dtype)
+        t = _flat_target(target, dtype)
         if mask is not None:
             t = torch.where(mask.reshape(-1), t, torch.zeros((), dtype=dtype, device=t.device))
         if min_width is None:
@@ -734,7 +741,7 @@ def two_hot_loss(
     num_bins = locations.numel()
     with _no_autocast(logits.device.type):
         flat = _flat_logits(logits, num_bins, dtype, mask)
-        t = target.reshape(-1).to(dtype)
+        t = _flat_target(target, dtype)
         if mask is not None:
             t = torch.where(mask.reshape(-1), t, torch.zeros((), dtype=dtype, device=t.device))
         if fused:
