@@ -91,6 +91,19 @@ def test_concurrent_python_threads_get_correct_results() -> None:
         assert torch.equal(grad, serial[i % 4][1])
 
 
+def _python(code: str, **env: str) -> str:
+    """Standard output of ``code`` run by a fresh interpreter with ``env`` added."""
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        env=dict(os.environ, **env),
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=60,
+    )
+    return out.stdout
+
+
 @pytest.mark.skipif(not hasattr(os, "fork"), reason="needs fork()")
 def test_a_forked_child_does_not_enter_the_parents_openmp_team() -> None:
     """libgomp's team does not survive fork(); the child's kernels start their own threads."""
@@ -109,19 +122,13 @@ if pid == 0:
     os._exit(0 if ok else 3)
 print(parent, os.waitpid(pid, 0)[1])
 """
-    out = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=60
-    )
-    assert out.stdout.split()[-1] == "0", out.stdout + out.stderr
+    out = _python(code)
+    assert out.split()[-1] == "0", out
 
 
 def test_openmp_sharing_can_be_turned_off() -> None:
     code = "from hlgauss_torch import native; print(native.info()['threads'])"
-    env = dict(os.environ, HLGAUSS_NATIVE_OPENMP="0")
-    out = subprocess.run(
-        [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True
-    )
-    assert out.stdout.strip() == "pthreads"
+    assert _python(code, HLGAUSS_NATIVE_OPENMP="0").split()[-1] == "pthreads"
 
 
 @settings(max_examples=60, deadline=None)
@@ -307,11 +314,7 @@ def test_dispatch_rules() -> None:
 
 def test_environment_variable_disables_loading() -> None:
     code = "from hlgauss_torch import native; i = native.info(); print(i['available'], i['reason'])"
-    env = dict(os.environ, HLGAUSS_NATIVE="0")
-    out = subprocess.run(
-        [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True
-    )
-    assert out.stdout.strip() == "False disabled by HLGAUSS_NATIVE=0"
+    assert _python(code, HLGAUSS_NATIVE="0").strip() == "False disabled by HLGAUSS_NATIVE=0"
 
 
 def test_functional_losses_use_it(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -237,8 +237,9 @@ def usable(logits: Tensor) -> bool:
     return usable_for(logits.device.type, logits.dtype)
 
 
-#: The target kernels' work per thread on the OpenMP team (they run serially without one),
-#: in each kernel's unit, from crossovers measured with 2 threads on the development VM:
+#: The target kernels' work per thread on the OpenMP team (with per-call threads they split
+#: from :data:`PTHREAD_MIN_LOGITS` units), in each kernel's unit, from crossovers measured with
+#: 2 threads on the development VM:
 #: HL-Gauss standardised edges (rows x (window + 1)), Two-Hot rows, C51 probabilities (N x K).
 _TARGET_GRAIN = {"gauss_edges": 1 << 13, "two_hot": 1 << 10, "c51_project": 1 << 11}
 
@@ -247,7 +248,7 @@ def _threads(work: int, grain: int = OPENMP_GRAIN_LOGITS) -> int:
     """Threads for a kernel call: at most one per ``grain`` of ``work`` on the OpenMP team.
 
     ``work`` counts logits for the cross-entropy (the default grain); with per-call threads
-    (no OpenMP team) it uses all of torch's threads from :data:`PTHREAD_MIN_LOGITS` logits.
+    (no OpenMP team) every kernel uses all of torch's threads from :data:`PTHREAD_MIN_LOGITS`.
     """
     if _STATE.get("threads") == "openmp":
         return max(1, min(torch.get_num_threads(), work // grain))

@@ -51,29 +51,57 @@ HLG_API int hlg_set_openmp(void *parallel, void *thread_num, void *num_threads) 
     return 0;
 }
 
-/* The target kernels' rows over the OpenMP team (serially without one): `part` runs rows
- * [r0, r1) of the call that `args` describes and returns its count of NaN targets. */
-typedef int64_t (*hlg_part_t)(const void *args, int64_t r0, int64_t r1);
+/* Every kernel's rows split over threads: `part` runs rows [r0, r1) of the call that `args`
+ * describes and returns their sum (a loss total, or a count of NaN targets). On the OpenMP team
+ * when one is set, else on pthreads started for the call (thread 0 is the caller); partial
+ * sums are added in thread order. */
+typedef double (*hlg_part_t)(const void *args, int64_t r0, int64_t r1);
 typedef struct {
     hlg_part_t part;
     const void *args;
-    int64_t n;
-    int64_t *counts;
+    int64_t n, r0, r1; /* the rows of the call; a pthread's share */
+    double *sums;
+    double sum;
 } hlg_rows_t;
 
-static void hlg_rows_job(void *arg) {
+static void hlg_team_job(void *arg) { /* one OpenMP team member's share */
     const hlg_rows_t *r = (const hlg_rows_t *)arg;
     const int64_t t = hlg_omp_thread_num(), nt = hlg_omp_num_threads();
-    r->counts[t] = r->part(r->args, r->n * t / nt, r->n * (t + 1) / nt);
+    r->sums[t] = r->part(r->args, r->n * t / nt, r->n * (t + 1) / nt);
 }
 
-static int64_t hlg_for_rows(hlg_part_t part, const void *args, int64_t n, int nthreads) {
+static void *hlg_thread_job(void *arg) {
+    hlg_rows_t *r = (hlg_rows_t *)arg;
+    r->sum = r->part(r->args, r->r0, r->r1);
+    return NULL;
+}
+
+static double hlg_for_rows(hlg_part_t part, const void *args, int64_t n, int nthreads) {
     if (nthreads > 64) nthreads = 64;
-    if (!hlg_gomp_parallel || nthreads <= 1 || n < 2 * nthreads) return part(args, 0, n);
-    int64_t counts[64] = {0}, total = 0; /* a smaller team leaves slots at 0 */
-    hlg_rows_t r = {part, args, n, counts};
-    hlg_gomp_parallel(hlg_rows_job, &r, (unsigned)nthreads, 0);
-    for (int t = 0; t < nthreads; ++t) total += counts[t];
+    if (nthreads <= 1 || n < 2 * nthreads) return part(args, 0, n);
+    double total = 0.0;
+    if (hlg_gomp_parallel) {
+        double sums[64] = {0}; /* a smaller team leaves slots at 0 */
+        hlg_rows_t r = {part, args, n, 0, n, sums, 0.0};
+        hlg_gomp_parallel(hlg_team_job, &r, (unsigned)nthreads, 0);
+        for (int t = 0; t < nthreads; ++t) total += sums[t];
+        return total;
+    }
+    hlg_rows_t jobs[64];
+    pthread_t tid[64];
+    int started[64];
+    for (int t = 0; t < nthreads; ++t) {
+        jobs[t] = (hlg_rows_t){part, args, n, n * t / nthreads, n * (t + 1) / nthreads, NULL, 0.0};
+        started[t] = t > 0 && pthread_create(&tid[t], NULL, hlg_thread_job, &jobs[t]) == 0;
+    }
+    hlg_thread_job(&jobs[0]);
+    for (int t = 0; t < nthreads; ++t) {
+        if (t > 0 && started[t])
+            pthread_join(tid[t], NULL);
+        else if (t > 0)
+            hlg_thread_job(&jobs[t]); /* thread creation failed: do its rows here */
+        total += jobs[t].sum;
+    }
     return total;
 }
 
@@ -390,8 +418,6 @@ HLG_WINDOW_DOT(double, f64)
         T scale;                                                                               \
         T *rows;                                                                               \
         T *grad;                                                                               \
-        int64_t r0, r1;                                                                        \
-        double total;                                                                          \
     } job_##SUF;                                                                               \
                                                                                                \
     /* row n's weight j: nw itself, or -r_n (E_{j+1} - E_j) / (E_k - E_0) from the erf edges */ \
@@ -407,11 +433,11 @@ HLG_WINDOW_DOT(double, f64)
         return a->tgt + n * (a->k + (a->kind == HLG_TARGET_ERF));                              \
     }                                                                                          \
                                                                                                \
-    static void *fwd_job_##SUF(void *arg) {                                                    \
-        job_##SUF *a = (job_##SUF *)arg;                                                       \
+    static double fwd_part_##SUF(const void *p, int64_t r0, int64_t r1) {                     \
+        const job_##SUF *a = (const job_##SUF *)p;                                             \
         const int64_t K = a->K, k = a->k;                                                      \
         double total = 0.0;                                                                    \
-        for (int64_t n = a->r0; n < a->r1; ++n) {                                              \
+        for (int64_t n = r0; n < r1; ++n) {                                                    \
             const T *l = a->logits + n * K;                                                    \
             const T *t = row_target_##SUF(a, n);                                               \
             const T *lw = l + (a->start ? a->start[n] : 0);                                    \
@@ -432,64 +458,6 @@ HLG_WINDOW_DOT(double, f64)
             }                                                                                  \
             total += (double)v;                                                                \
         }                                                                                      \
-        a->total = total;                                                                      \
-        return NULL;                                                                           \
-    }                                                                                          \
-                                                                                               \
-    typedef struct {                                                                           \
-        void *(*fn)(void *);                                                                   \
-        const job_##SUF *base;                                                                 \
-        int64_t n;                                                                             \
-        double *totals;                                                                        \
-    } team_##SUF;                                                                              \
-                                                                                               \
-    /* one OpenMP team member's share of the rows */                                           \
-    static void team_job_##SUF(void *arg) {                                                    \
-        const team_##SUF *tm = (const team_##SUF *)arg;                                        \
-        const int64_t t = hlg_omp_thread_num(), nt = hlg_omp_num_threads();                    \
-        job_##SUF j = *tm->base;                                                               \
-        j.r0 = tm->n * t / nt;                                                                 \
-        j.r1 = tm->n * (t + 1) / nt;                                                           \
-        j.total = 0.0;                                                                         \
-        tm->fn(&j);                                                                            \
-        tm->totals[t] = j.total;                                                               \
-    }                                                                                          \
-                                                                                               \
-    static double run_##SUF(void *(*fn)(void *), job_##SUF *base, int64_t n, int nthreads) {   \
-        if (nthreads > 64) nthreads = 64;                                                      \
-        if (nthreads <= 1 || n < 2 * nthreads) {                                               \
-            base->r0 = 0;                                                                      \
-            base->r1 = n;                                                                      \
-            fn(base);                                                                          \
-            return base->total;                                                                \
-        }                                                                                      \
-        if (hlg_gomp_parallel) { /* the team may be smaller than asked: unused slots stay 0 */ \
-            double totals[64] = {0};                                                           \
-            team_##SUF tm = {fn, base, n, totals};                                             \
-            hlg_gomp_parallel(team_job_##SUF, &tm, (unsigned)nthreads, 0);                     \
-            double total = 0.0;                                                                \
-            for (int t = 0; t < nthreads; ++t) total += totals[t];                             \
-            return total;                                                                      \
-        }                                                                                      \
-        job_##SUF jobs[64];                                                                    \
-        pthread_t tid[64];                                                                     \
-        int started[64];                                                                       \
-        for (int t = 0; t < nthreads; ++t) {                                                   \
-            jobs[t] = *base;                                                                   \
-            jobs[t].r0 = n * t / nthreads;                                                     \
-            jobs[t].r1 = n * (t + 1) / nthreads;                                               \
-            jobs[t].total = 0.0;                                                               \
-            started[t] = t > 0 && pthread_create(&tid[t], NULL, fn, &jobs[t]) == 0;            \
-        }                                                                                      \
-        fn(&jobs[0]);                                                                          \
-        double total = jobs[0].total;                                                          \
-        for (int t = 1; t < nthreads; ++t) {                                                   \
-            if (started[t])                                                                    \
-                pthread_join(tid[t], NULL);                                                    \
-            else                                                                               \
-                fn(&jobs[t]); /* thread creation failed: do its rows here */                   \
-            total += jobs[t].total;                                                            \
-        }                                                                                      \
         return total;                                                                          \
     }                                                                                          \
                                                                                                \
@@ -500,8 +468,8 @@ HLG_WINDOW_DOT(double, f64)
                                         const int64_t *start, const T *tgt, int64_t k,         \
                                         int kind, const T *rowf, double scale,                 \
                                         T *rows, T *grad, int nthreads) {                      \
-        job_##SUF a = {logits, K, start, tgt, k, kind, rowf, (T)scale, rows, grad, 0, n, 0.0};  \
-        return run_##SUF(fwd_job_##SUF, &a, n, nthreads);                                      \
+        const job_##SUF a = {logits, K, start, tgt, k, kind, rowf, (T)scale, rows, grad};       \
+        return hlg_for_rows(fwd_part_##SUF, &a, n, nthreads);                                  \
     }                                                                                          \
                                                                                                \
     /* Target y clamped into [edges[0], edges[K]] (NaN stays NaN) and the first bin of its    \
@@ -539,7 +507,7 @@ HLG_WINDOW_DOT(double, f64)
         T *x;                                                                                  \
     } edges_args_##SUF;                                                                        \
                                                                                                \
-    static int64_t gauss_edges_part_##SUF(const void *p, int64_t r0, int64_t r1) {             \
+    static double gauss_edges_part_##SUF(const void *p, int64_t r0, int64_t r1) {              \
         const edges_args_##SUF *a = (const edges_args_##SUF *)p;                               \
         const T *y = a->y, *edges = a->edges;                                                  \
         const int64_t K = a->K, window = a->window;                                            \
@@ -556,7 +524,7 @@ HLG_WINDOW_DOT(double, f64)
             T *xr = x + i * (window + 1);                                                      \
             for (int64_t j = 0; j <= window; ++j) xr[j] = (edges[s + j] - v) * (T)c;           \
         }                                                                                      \
-        return nans;                                                                           \
+        return (double)nans; /* exact: counts stay far below 2^53 */                           \
     }                                                                                          \
                                                                                                \
     HLG_API int64_t hlg_gauss_edges_##SUF(const T *y, int64_t n, const T *edges, int64_t K,     \
@@ -564,7 +532,7 @@ HLG_WINDOW_DOT(double, f64)
                                           double inv_width, int64_t *start, T *x,              \
                                           int nthreads) {                                      \
         const edges_args_##SUF a = {y, edges, K, window, c, uniform, lo, inv_width, start, x};  \
-        return hlg_for_rows(gauss_edges_part_##SUF, &a, n, nthreads);                          \
+        return (int64_t)hlg_for_rows(gauss_edges_part_##SUF, &a, n, nthreads);                          \
     }                                                                                          \
                                                                                                \
     /* The whole clipped HL-Gauss target as dense weights for a small batch:                   \
@@ -635,7 +603,7 @@ HLG_SEARCH(double, f64)
         T *w, *dense;                                                                          \
     } two_hot_args_##SUF;                                                                      \
                                                                                                \
-    static int64_t two_hot_part_##SUF(const void *p, int64_t r0, int64_t r1) {                 \
+    static double two_hot_part_##SUF(const void *p, int64_t r0, int64_t r1) {                  \
         const two_hot_args_##SUF *a = (const two_hot_args_##SUF *)p;                           \
         const T *y = a->y, *z = a->z, *rowf = a->rowf;                                         \
         const int64_t K = a->K;                                                                \
@@ -675,7 +643,7 @@ HLG_SEARCH(double, f64)
                 w[2 * i + 1] = r * frac;                                                       \
             }                                                                                  \
         }                                                                                      \
-        return nans;                                                                           \
+        return (double)nans;                                                                   \
     }                                                                                          \
                                                                                                \
     HLG_API int64_t hlg_two_hot_##SUF(const T *y, int64_t n, const T *z, int64_t K,            \
@@ -684,7 +652,7 @@ HLG_SEARCH(double, f64)
                                       T *dense, int nthreads) {                                \
         const two_hot_args_##SUF a = {y, z, K, uniform, z0, inv_spacing, rowf, scale,          \
                                       start, w, dense};                                        \
-        return hlg_for_rows(two_hot_part_##SUF, &a, n, nthreads);                              \
+        return (int64_t)hlg_for_rows(two_hot_part_##SUF, &a, n, nthreads);                              \
     }
 HLG_TWO_HOT(float, f32)
 HLG_TWO_HOT(double, f64)
@@ -706,7 +674,7 @@ HLG_TWO_HOT(double, f64)
         T *out;                                                                                \
     } c51_args_##SUF;                                                                          \
                                                                                                \
-    static int64_t c51_part_##SUF(const void *p, int64_t r0, int64_t r1) {                     \
+    static double c51_part_##SUF(const void *p, int64_t r0, int64_t r1) {                      \
         const c51_args_##SUF *a = (const c51_args_##SUF *)p;                                   \
         const T *q = a->q, *r = a->r, *gamma = a->gamma, *done = a->done, *z = a->z;           \
         const int64_t K = a->K;                                                                \
