@@ -186,12 +186,15 @@ def _weigh_and_mask(loss: Tensor, weight: Tensor | None, mask: Tensor | None) ->
 #: native ``log_softmax`` autograd take the fewest ops. Above it the window path wins on memory
 #: traffic. Measured in ``benchmarks/loss_speed.py``; it changes speed only, never results.
 DENSE_MAX_LOGITS = 64 * 1024
-#: With the native kernels (:mod:`hlgauss_torch.native`) loaded, their fused autograd function
-#: computes the cross-entropy from this many logits; below it a C-built dense target and
-#: PyTorch's own ``log_softmax`` autograd cost less than any custom autograd function. HL-Gauss
-#: switches earlier (its dense target costs more). Measured like ``DENSE_MAX_LOGITS``.
+#: With the native kernels (:mod:`hlgauss_torch.native`) loaded, a cross-entropy against given
+#: probabilities runs in their fused autograd function from this many logits; below it
+#: PyTorch's own ``log_softmax`` autograd costs less. Measured like ``DENSE_MAX_LOGITS``.
 NATIVE_MIN_LOGITS = 16 * 1024
-NATIVE_MIN_LOGITS_HL_GAUSS = 4 * 1024
+#: With the native kernels, the HL-Gauss and Two-Hot losses are one kernel call that builds
+#: each row's target in the row. From this many logits HL-Gauss builds its window edges in a
+#: first pass and takes PyTorch's vectorised ``erf`` over all of them, 4-6 % faster there on
+#: the development VM (and 3-22 % slower below it). Two-Hot always builds its pair in the row.
+NATIVE_ROW_MAX_LOGITS = 1 << 19
 _SCATTER_CHUNK_FRACTION = 16  # the backward's int64 window index stays <= 1/8 of the logits
 
 
@@ -620,19 +623,25 @@ def hl_gauss_loss(
         if fused:
             fold = _Folded(flat.shape[0], reduction, weight, mask, dtype)
             scale = fold.scale or 1.0
-            if flat.numel() < NATIVE_MIN_LOGITS_HL_GAUSS:  # C target, PyTorch autograd
-                nw, nans = _native.hl_gauss_dense_weights(
-                    t, edges, sigma, window, uniform, fold.rows, scale, dtype
+            if flat.numel() < NATIVE_ROW_MAX_LOGITS and window <= _native.MAX_ROW_WINDOW:
+                out, nans = _native.row_target_cross_entropy(
+                    flat,
+                    t,
+                    "hl_gauss",
+                    edges,
+                    uniform,
+                    fold.rows,
+                    scale,
+                    fold.per_row,
+                    sigma=sigma,
+                    window=window,
                 )
-                if nans and validate_args and nan_policy == "raise":
-                    raise _nan_error(nans)
-                out = _logp_dot(flat, nw, fold.per_row)
             else:
                 out, nans = _native.hl_gauss_cross_entropy(
                     flat, t, edges, sigma, window, uniform, fold.rows, scale, fold.per_row
                 )
-                if nans and validate_args and nan_policy == "raise":
-                    raise _nan_error(nans)
+            if nans and validate_args and nan_policy == "raise":
+                raise _nan_error(nans)
             return _finish(out, batch, fold, weight, mask)
         if out_of_range == "clip":
             start, p = _hl_gauss_window_fast(t, edges, sigma, window, uniform)
@@ -746,16 +755,11 @@ def two_hot_loss(
             t = torch.where(mask.reshape(-1), t, torch.zeros((), dtype=dtype, device=t.device))
         if fused:
             fold = _Folded(flat.shape[0], reduction, weight, mask, dtype)
-            dense = flat.numel() < NATIVE_MIN_LOGITS
-            start, w, nans = _native.two_hot_weights(
-                t, locations, uniform, fold.rows, fold.scale or 1.0, dtype, dense
+            out, nans = _native.row_target_cross_entropy(
+                flat, t, "two_hot", locations, uniform, fold.rows, fold.scale or 1.0, fold.per_row
             )
             if nans and validate_args and nan_policy == "raise":
                 raise _nan_error(nans)
-            if dense:
-                out = _logp_dot(flat, w, fold.per_row)
-            else:
-                out = _native.cross_entropy(flat, start, w, fold.per_row)
             return _finish(out, batch, fold, weight, mask)
         if uniform is not None:  # uniform atoms: locate the pair arithmetically
             z0, spacing = uniform

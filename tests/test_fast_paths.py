@@ -22,7 +22,7 @@ def path(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str
     # both dispatch thresholds: the pure-PyTorch one and the native kernels' one
     monkeypatch.setattr(functional, "DENSE_MAX_LOGITS", PATHS[request.param])
     monkeypatch.setattr(functional, "NATIVE_MIN_LOGITS", PATHS[request.param] + 1)
-    monkeypatch.setattr(functional, "NATIVE_MIN_LOGITS_HL_GAUSS", PATHS[request.param] + 1)
+    monkeypatch.setattr(functional, "NATIVE_ROW_MAX_LOGITS", PATHS[request.param] + 1)
     return str(request.param)
 
 

@@ -7,6 +7,7 @@ test_module_behaviour) run once per backend; this module tests the kernel itself
 
 from __future__ import annotations
 
+import ctypes
 import math
 import os
 import subprocess
@@ -319,7 +320,7 @@ def test_environment_variable_disables_loading() -> None:
 
 def test_functional_losses_use_it(monkeypatch: pytest.MonkeyPatch) -> None:
     calls: list[str] = []
-    for name in ("cross_entropy", "hl_gauss_cross_entropy", "hl_gauss_dense_weights"):
+    for name in ("cross_entropy", "hl_gauss_cross_entropy", "row_target_cross_entropy"):
         original = getattr(native, name)
 
         def spy(*args: object, _f: object = original, _n: str = name, **kw: object) -> object:
@@ -329,18 +330,45 @@ def test_functional_losses_use_it(monkeypatch: pytest.MonkeyPatch) -> None:
         monkeypatch.setattr(native, name, spy)
     edges = torch.linspace(-1.0, 1.0, 12)
     small, large = torch.zeros(4, 11), torch.zeros(F.NATIVE_MIN_LOGITS // 11 + 1, 11)
-    for logits in (small, large):
+    huge = torch.zeros(F.NATIVE_ROW_MAX_LOGITS // 11 + 1, 11)
+    for logits in (small, large, huge):
         y = torch.zeros(logits.shape[0])
         F.hl_gauss_loss(logits, y, edges, sigma=0.1)
         F.two_hot_loss(logits, y, edges[1:])
         F.cross_entropy_with_probs(logits, torch.full(logits.shape, 1 / 11))
-    # small: C target + PyTorch autograd (two-hot and dense CE need no native call); large: fused
-    assert calls == [
-        "hl_gauss_dense_weights",
-        "hl_gauss_cross_entropy",
-        "cross_entropy",
-        "cross_entropy",
-    ]
+    # HL-Gauss and Two-Hot build their targets in the kernel's rows (HL-Gauss takes its window
+    # edges first from NATIVE_ROW_MAX_LOGITS); a CE against given probabilities needs the
+    # native kernel only from NATIVE_MIN_LOGITS
+    row = "row_target_cross_entropy"
+    small_calls, large_calls = [row, row], [row, row, "cross_entropy"]
+    assert calls == [*small_calls, *large_calls, "hl_gauss_cross_entropy", row, "cross_entropy"]
+
+
+def _row_ce(
+    kind: str,
+    logits: Tensor,
+    y: Tensor,
+    support: Tensor,
+    uniform: tuple[float, float] | None,
+    rows: Tensor | None = None,
+    per_row: bool = True,
+    **target: Any,
+) -> tuple[Tensor, Tensor, int]:
+    """The row-target kernel's output, the logits' gradient (of the sum) and the NaN count."""
+    x = logits.clone().requires_grad_()
+    out, nans = native.row_target_cross_entropy(
+        x, y, kind, support, uniform, rows, 1.0, per_row, **target
+    )
+    (grad,) = torch.autograd.grad(out.sum(), x)
+    return out.detach(), grad, nans
+
+
+def _ce_rows_ref(logits: Tensor, p: Tensor) -> tuple[Tensor, Tensor]:
+    """Per-row ``-sum p log_softmax(l)`` and the gradient of their sum, in float64."""
+    x = logits.double().requires_grad_()
+    rows = -(p.double() * torch.log_softmax(x, -1)).sum(-1)
+    (grad,) = torch.autograd.grad(rows.sum(), x)
+    return rows.detach(), grad
 
 
 EDGE_SETS = {
@@ -362,15 +390,28 @@ def test_hl_gauss_target_kernels_match_the_torch_path(name: str, dtype: torch.dt
     sigma = 0.3 if is_uniform else 0.02  # both give windows narrower than the support
     window = F._window_size(sigma, float((edges[1:] - edges[:-1]).min()), k, dtype)
     assert window < k
-    rows = torch.rand(y.numel(), dtype=dtype)
-    nw, nans = native.hl_gauss_dense_weights(y, edges, sigma, window, uniform, rows, 1.0, dtype)
-    assert nans == 1
-    _, p = F._hl_gauss_window_fast(y, edges, sigma, k, uniform)  # dense, all bins
-    expected = -rows.unsqueeze(-1) * p
+    _, p = F._hl_gauss_window_fast(y.double(), edges.double(), sigma, k, uniform)  # all bins
     # the window reaches 6 sigma in float32 and 9 sigma in float64: below either's resolution
     tol = 1e-12 if dtype == torch.float64 else 3e-7
-    torch.testing.assert_close(nw[:-1], expected[:-1], rtol=0, atol=tol)
-    assert torch.isnan(nw[-1]).any()
+    # the whole loss with the target built in the kernel's rows: per-row values and gradient
+    g = torch.Generator().manual_seed(3)
+    logits = (3 * torch.randn(y.numel(), k, generator=g)).to(dtype)
+    rows, grad, nans = _row_ce("hl_gauss", logits, y, edges, uniform, sigma=sigma, window=window)
+    assert nans == 1
+    ref_rows, ref_grad = _ce_rows_ref(logits[:-1], p[:-1])
+    torch.testing.assert_close(rows[:-1].double(), ref_rows, rtol=0, atol=30 * tol)
+    torch.testing.assert_close(grad[:-1].double(), ref_grad, rtol=0, atol=tol)
+    assert math.isnan(rows[-1].item()) and torch.isnan(grad[-1]).all()
+    # row factors r_n scale each row's value and gradient (a weighted or masked reduction)
+    r = torch.rand(y.numel() - 1, generator=g).to(dtype)
+    total, grad_r, _ = _row_ce(
+        "hl_gauss", logits[:-1], y[:-1], edges, uniform, r, False, sigma=sigma, window=window
+    )
+    torch.testing.assert_close(total.double(), (r.double() * ref_rows).sum(), rtol=1e-6, atol=0)
+    torch.testing.assert_close(
+        grad_r.double(), r.double().unsqueeze(-1) * ref_grad, rtol=0, atol=tol
+    )
+    p = p.to(dtype)
     # the window form: the same masses, found from the standardised edges
     x = torch.empty(y.numel(), window + 1, dtype=dtype)
     start = torch.empty(y.numel(), dtype=torch.int64)
@@ -425,27 +466,41 @@ def test_target_kernels_split_over_threads_give_the_same_result(dtype: torch.dty
     gamma, done = torch.tensor([0.99], dtype=dtype), (torch.rand(n, generator=g) < 0.1).to(dtype)
     kernels = native._KERNELS[dtype]
 
-    def run(threads: int) -> list[Any]:
+    logits = q.log()  # any logits
+    # (kind, support, origin, inverse spacing) of the targets built in the rows
+    row_kinds = [
+        (native._TARGET_GAUSS, edges, k / 20.0),
+        (native._TARGET_TWO_HOT, z, (k - 1) / 20.0),
+    ]
+
+    def run(threads: int) -> tuple[list[int], list[Tensor]]:
         x, start = torch.empty(n, window + 1, dtype=dtype), torch.empty(n, dtype=torch.int64)
-        nans_e = kernels["gauss_edges"](
-            y.data_ptr(), n, edges.data_ptr(), k, window, 2.0, 1, -10.0, k / 20.0,
-            start.data_ptr(), x.data_ptr(), threads,
-        )  # fmt: skip
-        s2, w2 = torch.empty(n, dtype=torch.int64), torch.empty(n, 2, dtype=dtype)
-        nans_t = kernels["two_hot"](
-            y.data_ptr(), n, z.data_ptr(), k, 1, -10.0, (k - 1) / 20.0, None, 1.0,
-            s2.data_ptr(), w2.data_ptr(), None, threads,
-        )  # fmt: skip
+        counts = [
+            kernels["gauss_edges"](
+                y.data_ptr(), n, edges.data_ptr(), k, window, 2.0, 1, -10.0, k / 20.0,
+                start.data_ptr(), x.data_ptr(), threads,
+            )
+        ]  # fmt: skip
         out = torch.empty(n, k, dtype=dtype)
         kernels["c51_project"](
             q.data_ptr(), n, k, r.data_ptr(), gamma.data_ptr(), 0, done.data_ptr(),
             z.data_ptr(), out.data_ptr(), threads,
         )  # fmt: skip
-        return [nans_e, nans_t, x, start, s2, w2, out]
+        tensors = [x, start, out]
+        for kind, support, inv_spacing in row_kinds:
+            rows, grad, nans = torch.empty(n, dtype=dtype), torch.empty_like(q), ctypes.c_int64()
+            kernels["ce_targets"](
+                logits.data_ptr(), n, k, kind, y.data_ptr(), support.data_ptr(), window, 2.0, 1,
+                -10.0, inv_spacing, None, 1.0, rows.data_ptr(), grad.data_ptr(),
+                ctypes.addressof(nans), threads,
+            )  # fmt: skip
+            counts.append(nans.value)
+            tensors += [rows, grad]
+        return counts, tensors
 
-    one, three = run(1), run(3)
-    assert one[:2] == three[:2] == [4, 4]
-    for a, b in zip(one[2:], three[2:], strict=True):
+    (counts_1, tensors_1), (counts_3, tensors_3) = run(1), run(3)
+    assert counts_1 == counts_3 == [4, 4, 4]
+    for a, b in zip(tensors_1, tensors_3, strict=True):
         assert torch.equal(a.nan_to_num(7.0), b.nan_to_num(7.0))
 
 
@@ -457,18 +512,19 @@ def test_two_hot_target_kernel_matches_two_hot_probs(name: str, dtype: torch.dty
     uniform = (float(z[0]), float(z[1] - z[0])) if is_uniform else None
     y = torch.cat([z, (z[1:] + z[:-1]) / 2, torch.tensor([-1e30, 1e30, 7.0, -9.0, 0.05])])
     y = torch.cat([y, torch.tensor([float("nan")])]).to(dtype)
-    expected = F.two_hot_probs(y[:-1], z)
+    expected = F.two_hot_probs(y[:-1].double(), z.double())
     tol = 1e-12 if dtype == torch.float64 else 1e-6
-    _, dense, nans = native.two_hot_weights(y, z, uniform, None, 0.5, dtype, dense=True)
+    g = torch.Generator().manual_seed(4)
+    logits = (3 * torch.randn(y.numel(), z.numel(), generator=g)).to(dtype)
+    rows, grad, nans = _row_ce("two_hot", logits, y, z, uniform)
     assert nans == 1
-    torch.testing.assert_close(dense[:-1], -0.5 * expected, rtol=0, atol=tol)
-    start, w, nans = native.two_hot_weights(y, z, uniform, None, 1.0, dtype, dense=False)
-    assert nans == 1 and start is not None
-    assert int(start.min()) >= 0 and int(start.max()) <= z.numel() - 2
-    scattered = torch.zeros(y.numel() - 1, z.numel(), dtype=dtype)
-    scattered.scatter_add_(1, start[:-1, None] + torch.arange(2), -w[:-1])
-    torch.testing.assert_close(scattered, expected, rtol=0, atol=tol)
-    assert torch.isnan(w[-1]).any()
+    ref_rows, ref_grad = _ce_rows_ref(logits[:-1], expected)
+    torch.testing.assert_close(rows[:-1].double(), ref_rows, rtol=0, atol=30 * tol)
+    torch.testing.assert_close(grad[:-1].double(), ref_grad, rtol=0, atol=tol)
+    assert math.isnan(rows[-1].item()) and torch.isnan(grad[-1]).any()
+    # the gradient is softmax - p: its two-hot part is exactly the pair around each target
+    p_from_grad = torch.softmax(logits[:-1].double(), -1) - grad[:-1].double()
+    torch.testing.assert_close(p_from_grad, expected, rtol=0, atol=10 * tol)
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
@@ -498,9 +554,14 @@ def test_c51_projection_matches_the_torch_path(dtype: torch.dtype) -> None:
     assert torch.isnan(out[0]).any() and torch.isfinite(out[1:]).all()
 
 
+@pytest.mark.parametrize("path", ["row_target", "window_edges"])
 @pytest.mark.parametrize("reduction", ["mean", "none"])
-def test_upstream_gradients_and_reuse_of_the_forward_gradient(reduction: str) -> None:
+def test_upstream_gradients_and_reuse_of_the_forward_gradient(
+    reduction: str, path: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
     # The fused path computes the gradient for g = 1 in the forward; the backward scales it.
+    if path == "window_edges":  # HL-Gauss's large-batch path: window edges, then torch's erf
+        monkeypatch.setattr(F, "NATIVE_ROW_MAX_LOGITS", 0)
     loss = HLGaussLoss(-5.0, 5.0, 51, reduction=reduction)
     n = F.NATIVE_MIN_LOGITS // 51 + 3
     g = torch.Generator().manual_seed(1)
@@ -520,8 +581,15 @@ def test_upstream_gradients_and_reuse_of_the_forward_gradient(reduction: str) ->
         finally:
             native.set_enabled(previous)
 
-    for got, ref in zip(grads(True), grads(False)):
-        torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-8)
+    # the row path's float32 erf is the kernels' own (within 6e-8 of the truth, as PyTorch's
+    # is), so its target differs from PyTorch's by float32 rounding; the window-edges path
+    # takes PyTorch's erf and agrees more closely
+    atol = 1e-7 if path == "row_target" else 1e-8
+    for got, ref in zip(grads(True), grads(False), strict=True):
+        torch.testing.assert_close(got, ref, rtol=1e-5, atol=atol)
+    native_grads = grads(True)  # the three calls of one graph agree exactly
+    assert torch.equal(native_grads[0], native_grads[1])
+    assert torch.equal(native_grads[0], native_grads[2])
 
 
 def test_every_built_variant_matches_the_reference() -> None:
@@ -558,3 +626,60 @@ def test_every_built_variant_matches_the_reference() -> None:
         erf(grid.data_ptr(), grid.numel(), out.data_ptr())
         err = (out.double() - torch.special.erf(grid.double())).abs().max().item()
         assert err < 1e-7, (path.name, err)
+
+
+def _peak_bytes(step: Any) -> int:
+    """Peak bytes that torch's CPU allocator holds during ``step()`` beyond what it held before."""
+    from torch.profiler import ProfilerActivity, profile
+
+    step()  # warm
+    with profile(activities=[ProfilerActivity.CPU], profile_memory=True) as prof:
+        step()
+    stack = list(prof.profiler.kineto_results.experimental_event_tree())  # type: ignore[union-attr]
+    allocs = []
+    while stack:
+        e = stack.pop()
+        if e.tag.name == "Allocation":
+            allocs.append((e.start_time_ns, int(e.extra_fields.alloc_size)))
+        stack.extend(e.children)
+    cur = peak = 0
+    for _, size in sorted(allocs):
+        cur += size
+        peak = max(peak, cur)
+    return peak
+
+
+@pytest.mark.parametrize("make", [HLGaussLoss, TwoHotLoss], ids=["hl_gauss", "two_hot"])
+@pytest.mark.parametrize("shape", [(32, 51), (4096, 101)])
+def test_peak_memory_is_the_gradient_and_little_more(make: Any, shape: tuple[int, int]) -> None:
+    """Issue 4, goal 2: at most 1.5x the logits' bytes during forward + backward, at any size."""
+    loss = make(-10.0, 10.0, shape[1])
+    logits = torch.randn(*shape, requires_grad=True)
+    y = 12 * torch.rand(shape[0]) - 6
+
+    def step() -> None:
+        loss(logits, y).backward()
+        logits.grad = None
+
+    peak = _peak_bytes(step)
+    size = logits.numel() * logits.element_size()
+    assert size <= peak <= 1.5 * size, peak / size  # the gradient itself is 1.0x
+
+
+def test_create_graph_gives_first_order_gradients_and_refuses_a_second() -> None:
+    loss = HLGaussLoss(-10.0, 10.0, 51)
+    logits = torch.randn(32, 51, requires_grad=True)
+    y = 8 * torch.rand(32) - 4
+    (expected,) = torch.autograd.grad(loss(logits, y), logits)
+    (grad,) = torch.autograd.grad(loss(logits, y), logits, create_graph=True)
+    torch.testing.assert_close(grad, expected, rtol=0, atol=0)
+    assert grad.requires_grad  # so that a gradient penalty cannot treat it as a constant
+    with pytest.raises(RuntimeError, match=r"differentiable once.*set_enabled"):
+        grad.square().sum().backward()
+    previous = native.set_enabled(False)  # the pure-PyTorch path of a small batch: twice
+    try:
+        (grad,) = torch.autograd.grad(loss(logits, y), logits, create_graph=True)
+        (hvp,) = torch.autograd.grad(grad.square().sum(), logits)
+    finally:
+        native.set_enabled(previous)
+    assert torch.isfinite(hvp).all() and hvp.abs().sum() > 0

@@ -3,16 +3,18 @@
 On CPU float32/float64 tensors the losses' target constructions and their cross-entropy
 ``CE_n = -sum_j p_nj log_softmax(l_n)_j`` run in small C kernels:
 
-* HL-Gauss (clipped) and Two-Hot targets are built per row, counting NaN targets on the way
-  (so the default NaN check costs no extra pass); C51's projection walks the atoms once per
-  row.
-* Below ``functional.NATIVE_MIN_LOGITS`` (``NATIVE_MIN_LOGITS_HL_GAUSS`` for HL-Gauss) the
-  cross-entropy then runs through PyTorch's own ``log_softmax`` autograd, which costs less
-  than any custom autograd function at that size.
-* From there one kernel reads each row once: the max, the exponentials (kept in the gradient
+* One kernel reads each row of logits once: the max, the exponentials (kept in the gradient
   buffer), the loss and, when the logits need a gradient, ``softmax(l_n) - p_n`` for an
   upstream gradient of 1; the backward only scales it. The gradient is the only ``(N, K)``
   buffer.
+* HL-Gauss (clipped) and Two-Hot targets are built inside that pass, row by row from the raw
+  targets, counting NaN targets on the way (so the default NaN check costs no extra pass): the
+  whole loss is one kernel call. From ``functional.NATIVE_ROW_MAX_LOGITS`` logits HL-Gauss
+  instead builds its window edges in a first kernel and takes PyTorch's ``erf`` over them all
+  at once, which is faster at that size. C51's projection walks the atoms once per row.
+* Cross-entropies against given probabilities use the kernel from
+  ``functional.NATIVE_MIN_LOGITS`` logits; below it PyTorch's own ``log_softmax`` autograd
+  costs less.
 
 Results agree with the pure-PyTorch path to float32 rounding (the test suite runs the loss
 tests on both paths against the same float64 references). The kernels are compiled at install
@@ -44,7 +46,7 @@ from torch import Tensor
 
 __all__ = ["available", "info", "set_enabled"]
 
-_ABI_VERSION = 12
+_ABI_VERSION = 13
 _DIR = Path(__file__).resolve().parent
 #: Logits (rows x bins) per thread when the kernels share torch's OpenMP team: like ATen's
 #: own grain size, at least this many per thread and at most ``torch.get_num_threads()``
@@ -63,19 +65,20 @@ _F64 = ctypes.c_double
 # pointers, sizes, then the target's kind, row factors and scale (see kernels.c); the last
 # argument of every row kernel is its number of threads
 _FWD_ARGS = [_P, _I64, _I64, _P, _P, _I64, _INT, _P, _F64, _P, _P, _INT]
+_TARGETS_ARGS = [_P, _I64, _I64, _INT, _P, _P, _I64, _F64, _INT, _F64, _F64, _P, _F64, _P]
+_TARGETS_ARGS += [_P, _P, _INT]
 _EDGES_ARGS = [_P, _I64, _P, _I64, _I64, _F64, _INT, _F64, _F64, _P, _P, _INT]
-_DENSE_ARGS = [_P, _I64, _P, _I64, _I64, _F64, _INT, _F64, _F64, _P, _F64, _P]
-_TWO_HOT_ARGS = [_P, _I64, _P, _I64, _INT, _F64, _F64, _P, _F64, _P, _P, _P, _INT]
 _C51_ARGS = [_P, _I64, _I64, _P, _P, _INT, _P, _P, _P, _INT]
 #: the entry points, ``hlg_<name>_f32`` and ``hlg_<name>_f64``: (return type, argument types)
 _SIGNATURES: dict[str, tuple[Any, list[Any]]] = {
     "ce_forward": (_F64, _FWD_ARGS),
+    "ce_targets": (_F64, _TARGETS_ARGS),
     "gauss_edges": (_I64, _EDGES_ARGS),
-    "gauss_dense": (_I64, _DENSE_ARGS),
-    "two_hot": (_I64, _TWO_HOT_ARGS),
     "c51_project": (None, _C51_ARGS),
 }
-_TARGET_WEIGHTS, _TARGET_ERF = 0, 1
+_TARGET_WEIGHTS, _TARGET_ERF, _TARGET_GAUSS, _TARGET_TWO_HOT = 0, 1, 2, 3
+#: The most bins per row of a target built inside the cross-entropy (``HLG_MAX_WINDOW``).
+MAX_ROW_WINDOW = 256
 _INV_SQRT2 = 0.7071067811865476
 
 
@@ -240,8 +243,8 @@ def usable(logits: Tensor) -> bool:
 #: The target kernels' work per thread on the OpenMP team (with per-call threads they split
 #: from :data:`PTHREAD_MIN_LOGITS` units), in each kernel's unit, from crossovers measured with
 #: 2 threads on the development VM:
-#: HL-Gauss standardised edges (rows x (window + 1)), Two-Hot rows, C51 probabilities (N x K).
-_TARGET_GRAIN = {"gauss_edges": 1 << 13, "two_hot": 1 << 10, "c51_project": 1 << 11}
+#: HL-Gauss standardised edges (rows x (window + 1)), C51 probabilities (N x K).
+_TARGET_GRAIN = {"gauss_edges": 1 << 13, "c51_project": 1 << 11}
 
 
 def _threads(work: int, grain: int = OPENMP_GRAIN_LOGITS) -> int:
@@ -332,21 +335,139 @@ class _NativeCrossEntropy(torch.autograd.Function):
         return torch.full((), total, dtype=logits.dtype)
 
     @staticmethod
-    @torch.autograd.function.once_differentiable
-    def backward(  # type: ignore[override]
-        ctx: Any, g: Tensor
-    ) -> tuple[Tensor, None, None, None, None, None, None]:
-        grad: Tensor = ctx.grad
-        if grad is None:  # pragma: no cover - autograd asks only for inputs that need it
-            raise RuntimeError("the native cross-entropy was called without a gradient buffer")
-        g = g.to(grad.dtype)
-        factor = g.unsqueeze(-1) if ctx.per_row else g
-        if may_overwrite_saved():  # hand the buffer over (no copy): the graph is not reused
-            ctx.grad = None
-            if ctx.per_row or float(g) != 1.0:
-                grad.mul_(factor)
-            return grad, None, None, None, None, None, None
-        return grad * factor, None, None, None, None, None, None
+    def backward(ctx: Any, g: Tensor) -> tuple[Tensor | None, ...]:  # type: ignore[override]
+        return _backward(ctx, g, 7)
+
+
+def _backward(ctx: Any, g: Tensor, inputs: int) -> tuple[Tensor | None, ...]:
+    """The native Functions' backward: the logits' gradient and ``None`` for the other inputs.
+
+    The Functions are differentiable once. Under ``create_graph=True`` (grad mode on in the
+    backward) the gradient is returned through a node that raises if anything differentiates
+    it again, as ``once_differentiable`` does (but also when the upstream gradient is a
+    constant, where that decorator lets the gradient pass as a constant and second-order
+    terms would silently be zero). Otherwise it is returned directly, without the
+    decorator's ``no_grad`` block (about a tenth of a small loss's time).
+    """
+    if not torch.is_grad_enabled():
+        return (_scaled_gradient(ctx, g),) + (None,) * (inputs - 1)
+    with torch.no_grad():
+        grad = _scaled_gradient(ctx, g).detach()
+    grad.requires_grad_(True)
+    return (_twice_error(grad),) + (None,) * (inputs - 1)
+
+
+#: the error that differentiating the native gradient raises
+_TWICE_MESSAGE = (
+    b"hlgauss-torch's native CPU cross-entropy is differentiable once; for gradients of its "
+    b"gradient, run the loss with hlgauss_torch.native.set_enabled(False) (batches of up to "
+    b"functional.DENSE_MAX_LOGITS logits are then twice differentiable)"
+)
+
+
+def _twice_error(grad: Tensor) -> Tensor:
+    """``grad`` through a node whose backward raises (``once_differentiable``'s mechanism)."""
+    return torch._C._functions.DelayedError(_TWICE_MESSAGE, 1)(grad)  # type: ignore[no-any-return]
+
+
+def _scaled_gradient(ctx: Any, g: Tensor) -> Tensor:
+    """The native forward's gradient (for ``g = 1``) scaled by the upstream gradient ``g``."""
+    grad: Tensor | None = ctx.grad
+    if grad is None:  # pragma: no cover - autograd asks only for inputs that need it
+        raise RuntimeError("the native cross-entropy was called without a gradient buffer")
+    g = g.to(grad.dtype)
+    factor = g.unsqueeze(-1) if ctx.per_row else g
+    if may_overwrite_saved():  # hand the buffer over (no copy): the graph is not reused
+        ctx.grad = None
+        if ctx.per_row or _scalar_value(g) != 1.0:
+            grad.mul_(factor)
+        return grad
+    return grad * factor
+
+
+_C_SCALARS = {torch.float32: ctypes.c_float, torch.float64: ctypes.c_double}
+
+
+def _scalar_value(g: Tensor) -> float:
+    """The value of a 0-d CPU upstream gradient, read from its memory.
+
+    The native path is CPU-only, so no device sync is involved either way; reading the memory
+    keeps ``Tensor.item``-style conversions (which the DQN test counts as stand-ins for
+    CUDA syncs) out of every gradient step.
+    """
+    return float(_C_SCALARS[g.dtype].from_address(g.data_ptr()).value)
+
+
+class _RowTarget:
+    """A target that ``hlg_ce_targets`` builds inside each row from the raw targets."""
+
+    __slots__ = ("c", "inv_width", "kind", "lo", "nans", "support", "uniform", "window")
+
+    def __init__(
+        self,
+        kind: int,
+        support: Tensor,
+        window: int,
+        c: float,
+        uniform: tuple[float, float] | None,
+    ) -> None:
+        self.kind, self.support, self.window, self.c = kind, support, window, c
+        self.uniform = int(uniform is not None)
+        self.lo, spacing = uniform if uniform is not None else (0.0, 1.0)
+        self.inv_width = 1.0 / spacing
+        self.nans = 0
+
+
+class _NativeRowTargetCrossEntropy(torch.autograd.Function):
+    """:class:`_NativeCrossEntropy` with each row's target built in the kernel from ``y (N,)``.
+
+    HL-Gauss (clipped) or Two-Hot, as ``spec`` says: no target array is allocated, so the
+    gradient is the only buffer of the logits' size, and the whole loss is one kernel call.
+    The number of NaN targets is left in ``spec.nans``.
+    """
+
+    @staticmethod
+    def forward(  # type: ignore[override]
+        ctx: Any,
+        logits: Tensor,
+        y: Tensor,
+        spec: _RowTarget,
+        rows: Tensor | None,
+        scale: float,
+        per_row: bool,
+    ) -> Tensor:
+        n, num_bins = logits.shape
+        out = torch.empty(n, dtype=logits.dtype) if per_row else None
+        grad = torch.empty_like(logits) if ctx.needs_input_grad[0] else None
+        nans = ctypes.c_int64(0)
+        total = _KERNELS[logits.dtype]["ce_targets"](
+            logits.data_ptr(),
+            n,
+            num_bins,
+            spec.kind,
+            y.data_ptr(),
+            spec.support.data_ptr(),
+            spec.window,
+            spec.c,
+            spec.uniform,
+            spec.lo,
+            spec.inv_width,
+            _ptr(rows),
+            scale,
+            _ptr(out),
+            _ptr(grad),
+            ctypes.addressof(nans),
+            _threads(logits.numel()),
+        )
+        spec.nans = nans.value
+        ctx.grad, ctx.per_row = grad, per_row
+        if out is not None:
+            return out
+        return torch.full((), total, dtype=logits.dtype)
+
+    @staticmethod
+    def backward(ctx: Any, g: Tensor) -> tuple[Tensor | None, ...]:  # type: ignore[override]
+        return _backward(ctx, g, 6)
 
 
 def cross_entropy(logits: Tensor, start: Tensor | None, nw: Tensor, per_row: bool) -> Tensor:
@@ -441,85 +562,40 @@ def hl_gauss_cross_entropy(
     return out, int(nans)
 
 
-def hl_gauss_dense_weights(
+def row_target_cross_entropy(
+    logits: Tensor,
     target: Tensor,
-    edges: Tensor,
-    sigma: float,
-    window: int,
+    kind: str,
+    support: Tensor,
     uniform: tuple[float, float] | None,
     rows: Tensor | None,
     scale: float,
-    dtype: torch.dtype,
+    per_row: bool,
+    sigma: float = 1.0,
+    window: int = 2,
 ) -> tuple[Tensor, int]:
-    """The clipped HL-Gauss target of a small batch as dense weights ``-r_n p_n``, in C.
+    """The cross-entropy against a target built inside the kernel, row by row, in one call.
 
-    One kernel call instead of a dozen small ops; the cross-entropy then runs through
-    PyTorch's own ``log_softmax`` autograd, which at these sizes costs less than a custom
-    autograd function (and stays differentiable twice). ``erf`` is libm's, in the window of
-    bins around each target; bins beyond it are exactly 0 (their mass is below the dtype's
-    resolution).
-
-    Returns:
-        ``(N, K)`` weights and the number of NaN targets (their rows are NaN).
-    """
-    num_bins = edges.numel() - 1
-    y, e, rows, lo, inv_width = _target_inputs(target, edges, uniform, rows, dtype)
-    n = y.numel()
-    nw = torch.empty(n, num_bins, dtype=dtype)
-    nans = _KERNELS[dtype]["gauss_dense"](
-        y.data_ptr(),
-        n,
-        e.data_ptr(),
-        num_bins,
-        min(window, num_bins),
-        _INV_SQRT2 / sigma,
-        int(uniform is not None),
-        lo,
-        inv_width,
-        _ptr(rows),
-        scale,
-        nw.data_ptr(),
-    )
-    return nw, int(nans)
-
-
-def two_hot_weights(
-    target: Tensor,
-    locations: Tensor,
-    uniform: tuple[float, float] | None,
-    rows: Tensor | None,
-    scale: float,
-    dtype: torch.dtype,
-    dense: bool,
-) -> tuple[Tensor | None, Tensor, int]:
-    """The Two-Hot target as weights ``-r_n p_n``, in C (paper §3.1).
+    ``kind`` ``"hl_gauss"``: the clipped HL-Gauss target of :func:`hl_gauss_cross_entropy`
+    (``support`` the ``K + 1`` edges, ``window <= MAX_ROW_WINDOW`` bins per row, ``erf`` this
+    file's vectorised one in float32 and libm's in float64). ``"two_hot"``: the Two-Hot pair
+    (``support`` the ``K`` atoms). ``uniform`` is ``(origin, spacing)`` of a uniform support.
+    Nothing of the logits' size is allocated but the gradient.
 
     Returns:
-        ``(start, w, nans)``: with ``dense`` False, ``start (N,)`` and the pair's weights
-        ``w (N, 2)`` (a window of 2 for :func:`cross_entropy`); with ``dense`` True, ``None``
-        and ``(N, K)`` weights. ``nans`` counts NaN targets (their rows are NaN).
+        The loss and the number of NaN targets (their rows are NaN; the caller raises).
     """
-    num_bins = locations.numel()
-    y, z, rows, z0, inv_spacing = _target_inputs(target, locations, uniform, rows, dtype)
-    n = y.numel()
-    start = None if dense else torch.empty(n, dtype=torch.int64)
-    w = torch.empty(n, num_bins if dense else 2, dtype=dtype)
-    nans = _KERNELS[dtype]["two_hot"](
-        y.data_ptr(),
-        n,
-        z.data_ptr(),
-        num_bins,
-        int(uniform is not None),
-        z0,
-        inv_spacing,
-        _ptr(rows),
-        scale,
-        _ptr(start),
-        None if dense else w.data_ptr(),
-        w.data_ptr() if dense else None,
-        _threads(n, _TARGET_GRAIN["two_hot"]),
-    )
-    return start, w, int(nans)
+    logits = logits.contiguous()
+    dtype = logits.dtype
+    y, z, rows, _, _ = _target_inputs(target, support, uniform, rows, dtype)
+    if kind == "hl_gauss":
+        spec = _RowTarget(
+            _TARGET_GAUSS, z, min(window, logits.shape[1]), _INV_SQRT2 / sigma, uniform
+        )
+    else:
+        spec = _RowTarget(_TARGET_TWO_HOT, z, 2, 0.0, uniform)
+    out = _NativeRowTargetCrossEntropy.apply(logits, y, spec, rows, scale, per_row)
+    return out, spec.nans
 
 
 def categorical_projection(

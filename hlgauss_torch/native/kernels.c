@@ -9,8 +9,9 @@
  * The forward reads each row from memory once: max, exponentials, the window. Given a
  * gradient buffer it also writes the gradient for an upstream gradient of 1 while the row is
  * in cache (the exponentials are stored and rescaled), so no backward pass over the logits is
- * needed and nothing of size N x K is allocated besides the gradient. The target kernels below
- * build HL-Gauss, Two-Hot and C51 targets per row. GNU C (vector extensions) with no
+ * needed and nothing of size N x K is allocated besides the gradient. hlg_ce_targets builds
+ * each row's HL-Gauss or Two-Hot target inside the same pass, from the raw target; the other
+ * kernels below build HL-Gauss window edges and C51 targets per row. GNU C (vector extensions) with no
  * dependency on torch: the Python side passes data pointers through ctypes, so one build works
  * with any torch version.
  *
@@ -398,15 +399,59 @@ HLG_INLINE void scale_row_f64(double *d, int64_t K, double c) {
 HLG_WINDOW_DOT(float, f32)
 HLG_WINDOW_DOT(double, f64)
 
+/* First index i in [lo, hi) with a[i] > v (hi if none), for increasing a: a binary search,
+ * torch.bucketize(v, a[lo:hi], right=True) + lo. */
+#define HLG_SEARCH(T, SUF)                                                                     \
+    HLG_INLINE int64_t first_above_##SUF(const T *a, int64_t lo, int64_t hi, T v) {            \
+        while (lo < hi) {                                                                      \
+            const int64_t mid = lo + (hi - lo) / 2;                                            \
+            if (a[mid] <= v)                                                                   \
+                lo = mid + 1;                                                                  \
+            else                                                                               \
+                hi = mid;                                                                      \
+        }                                                                                      \
+        return lo;                                                                             \
+    }
+HLG_SEARCH(float, f32)
+HLG_SEARCH(double, f64)
+
 /* How a row's window of target weights nw[0..k) is given (the `kind` argument):
  *   HLG_TARGET_WEIGHTS  tgt (n, k) holds nw itself, negated and scaled by the caller;
  *   HLG_TARGET_ERF      tgt (n, k + 1) holds erf of the window's standardised edges (the clipped
  *                       HL-Gauss target, paper §3.1): nw_j = -r_n (E_{j+1} - E_j) / (E_k - E_0),
- *                       with r_n = rows[n], or `scale` when rows is NULL. */
+ *                       with r_n = rows[n], or `scale` when rows is NULL;
+ * and, for hlg_ce_targets, built in the row from the raw target y[n]:
+ *   HLG_TARGET_GAUSS    the clipped HL-Gauss target in a window of bins (as HLG_TARGET_ERF);
+ *   HLG_TARGET_TWO_HOT  the Two-Hot pair (as HLG_TARGET_WEIGHTS with k = 2). */
 #define HLG_TARGET_WEIGHTS 0
 #define HLG_TARGET_ERF 1
+#define HLG_TARGET_GAUSS 2
+#define HLG_TARGET_TWO_HOT 3
+/* the most bins per row a target built in the row may cover (a stack buffer) */
+#define HLG_MAX_WINDOW 256
 
-#define HLG_ROW_KERNELS(T, SUF)                                                           \
+#define HLG_ROW_KERNELS(T, SUF)                                                                \
+    /* sum_j nw_j log_softmax(l)[s + j] for one row, and with d (not NULL) the gradient for an \
+     * upstream gradient of 1 into d, while the row is in cache: nw_j = t[j] (erf == 0), or    \
+     * nw_j = f (t[j + 1] - t[j]) from erf edges t[0..k] (erf != 0). */                        \
+    HLG_INLINE T weight_##SUF(const T *t, int erf, T f, int64_t j) {                           \
+        return erf ? f * (t[j + 1] - t[j]) : t[j];                                             \
+    }                                                                                          \
+    HLG_INLINE T ce_row_##SUF(const T *l, int64_t K, const T *t, int erf, T f, int64_t k,      \
+                              int64_t s, T *d) {                                               \
+        T m, sum = 0;                                                                          \
+        const T logs = lse_row_##SUF(l, K, &m, &sum, d);                                       \
+        const T v = erf ? erf_window_dot_##SUF(t, f, l + s, k, m, logs)                        \
+                        : window_dot_##SUF(t, l + s, k, m, logs);                              \
+        if (d) { /* d holds exp(l - m) */                                                      \
+            T wsum = 0;                                                                        \
+            for (int64_t j = 0; j < k; ++j) wsum += weight_##SUF(t, erf, f, j);                \
+            scale_row_##SUF(d, K, -wsum / sum); /* softmax = e / sum */                        \
+            for (int64_t j = 0; j < k; ++j) d[s + j] += weight_##SUF(t, erf, f, j);            \
+        }                                                                                      \
+        return v;                                                                              \
+    }                                                                                          \
+                                                                                               \
     typedef struct {                                                                           \
         const T *logits;                                                                       \
         int64_t K;                                                                             \
@@ -418,64 +463,50 @@ HLG_WINDOW_DOT(double, f64)
         T scale;                                                                               \
         T *rows;                                                                               \
         T *grad;                                                                               \
+        /* the targets built in the row (hlg_ce_targets) */                                    \
+        const T *support;                                                                      \
+        int uniform;                                                                           \
+        double c, lo, inv_width;                                                               \
+        int64_t *nans;                                                                         \
     } job_##SUF;                                                                               \
                                                                                                \
-    /* row n's weight j: nw itself, or -r_n (E_{j+1} - E_j) / (E_k - E_0) from the erf edges */ \
-    HLG_INLINE T row_factor_##SUF(const job_##SUF *a, int64_t n) {                             \
-        if (a->kind == HLG_TARGET_WEIGHTS) return 1;                                           \
-        const T *e = a->tgt + n * (a->k + 1);                                                  \
-        return -(a->rowf ? a->rowf[n] : a->scale) / (e[a->k] - e[0]);                          \
-    }                                                                                          \
-    HLG_INLINE T weight_##SUF(const job_##SUF *a, const T *t, T f, int64_t j) {                \
-        return a->kind == HLG_TARGET_WEIGHTS ? t[j] : f * (t[j + 1] - t[j]);                   \
-    }                                                                                          \
-    HLG_INLINE const T *row_target_##SUF(const job_##SUF *a, int64_t n) {                      \
-        return a->tgt + n * (a->k + (a->kind == HLG_TARGET_ERF));                              \
+    HLG_INLINE T row_scale_##SUF(const job_##SUF *a, int64_t n) {                              \
+        return a->rowf ? a->rowf[n] : a->scale;                                                \
     }                                                                                          \
                                                                                                \
-    static double fwd_part_##SUF(const void *p, int64_t r0, int64_t r1) {                     \
+    static double fwd_part_##SUF(const void *p, int64_t r0, int64_t r1) {                      \
         const job_##SUF *a = (const job_##SUF *)p;                                             \
         const int64_t K = a->K, k = a->k;                                                      \
+        const int erf = a->kind == HLG_TARGET_ERF;                                             \
         double total = 0.0;                                                                    \
         for (int64_t n = r0; n < r1; ++n) {                                                    \
-            const T *l = a->logits + n * K;                                                    \
-            const T *t = row_target_##SUF(a, n);                                               \
-            const T *lw = l + (a->start ? a->start[n] : 0);                                    \
-            T m, sum = 0;                                                                      \
+            const T *t = a->tgt + n * (k + erf);                                               \
+            const T f = erf ? -row_scale_##SUF(a, n) / (t[k] - t[0]) : (T)1;                   \
             T *d = a->grad ? a->grad + n * K : NULL;                                           \
-            const T logs = lse_row_##SUF(l, K, &m, &sum, d);                                   \
-            const T v = a->kind == HLG_TARGET_WEIGHTS                                          \
-                            ? window_dot_##SUF(t, lw, k, m, logs)                              \
-                            : erf_window_dot_##SUF(t, row_factor_##SUF(a, n), lw, k, m, logs); \
+            const T v = ce_row_##SUF(a->logits + n * K, K, t, erf, f, k,                       \
+                                     a->start ? a->start[n] : 0, d);                           \
             if (a->rows) a->rows[n] = v;                                                       \
-            if (d) { /* the gradient for g = 1: d holds exp(l - m), the row is in cache */     \
-                const T f = row_factor_##SUF(a, n);                                            \
-                T wsum = 0;                                                                    \
-                for (int64_t j = 0; j < k; ++j) wsum += weight_##SUF(a, t, f, j);              \
-                scale_row_##SUF(d, K, -wsum / sum); /* softmax = e / sum */                    \
-                T *dw = d + (a->start ? a->start[n] : 0);                                      \
-                for (int64_t j = 0; j < k; ++j) dw[j] += weight_##SUF(a, t, f, j);             \
-            }                                                                                  \
             total += (double)v;                                                                \
         }                                                                                      \
         return total;                                                                          \
     }                                                                                          \
                                                                                                \
-    /* Returns the sum of the rows' values; with `rows`, also writes each row's value; with   \
+    /* Returns the sum of the rows' values; with `rows`, also writes each row's value; with    \
      * `grad`, also the gradient for an upstream gradient of 1, in the same pass (each row is  \
-     * read from memory once instead of once per direction). */                               \
+     * read from memory once instead of once per direction). */                                \
     HLG_API double hlg_ce_forward_##SUF(const T *logits, int64_t n, int64_t K,                 \
                                         const int64_t *start, const T *tgt, int64_t k,         \
                                         int kind, const T *rowf, double scale,                 \
                                         T *rows, T *grad, int nthreads) {                      \
-        const job_##SUF a = {logits, K, start, tgt, k, kind, rowf, (T)scale, rows, grad};       \
+        const job_##SUF a = {logits, K, start, tgt, k, kind, rowf, (T)scale, rows, grad,       \
+                             NULL, 0, 0.0, 0.0, 1.0, NULL};                                    \
         return hlg_for_rows(fwd_part_##SUF, &a, n, nthreads);                                  \
     }                                                                                          \
                                                                                                \
-    /* Target y clamped into [edges[0], edges[K]] (NaN stays NaN) and the first bin of its    \
-     * window of `window` bins, centred on y's bin and kept inside the support. Uniform       \
+    /* Target y clamped into [edges[0], edges[K]] (NaN stays NaN) and the first bin of its     \
+     * window of `window` bins, centred on y's bin and kept inside the support. Uniform        \
      * supports (`uniform` != 0) find the bin as floor((y - lo) * inv_width), others by binary \
-     * search (torch.bucketize(right=True) on the interior edges); NaN looks up 0. */         \
+     * search (torch.bucketize(right=True) on the interior edges); NaN looks up 0. */          \
     HLG_INLINE int64_t gauss_row_##SUF(T *v, const T *edges, int64_t K, int64_t window,        \
                                        int uniform, double lo, double inv_width) {             \
         const T e0 = edges[0], eK = edges[K];                                                  \
@@ -492,6 +523,84 @@ HLG_WINDOW_DOT(double, f64)
         return s < 0 ? 0 : (s > last ? last : s);                                              \
     }                                                                                          \
                                                                                                \
+    /* Two-Hot (paper §3.1; MuZero): y clamped into [z_0, z_{K-1}] splits its mass between the \
+     * two atoms around it, p_lo = (z_hi - y) / (z_hi - z_lo), p_hi = 1 - p_lo. Returns lo and \
+     * sets *frac = p_hi. Uniform atoms (`uniform` != 0) locate the pair as                    \
+     * floor((y - z0) * inv_spacing), others by binary search; NaN stays NaN in *frac. */      \
+    HLG_INLINE int64_t two_hot_pair_##SUF(T v, const T *z, int64_t K, int uniform, double z0,  \
+                                          double inv_spacing, T *frac) {                       \
+        int64_t lo;                                                                            \
+        if (uniform) {                                                                         \
+            T pos = (v - (T)z0) * (T)inv_spacing;                                              \
+            pos = pos < 0 ? 0 : (pos > (T)(K - 1) ? (T)(K - 1) : pos);                         \
+            const T fl = pos != pos ? (T)0 : floor(pos);                                       \
+            lo = (int64_t)fl > K - 2 ? K - 2 : (int64_t)fl;                                    \
+            *frac = pos - (T)lo;                                                               \
+        } else {                                                                               \
+            T c = v < z[0] ? z[0] : (v > z[K - 1] ? z[K - 1] : v);                             \
+            const T ci = c != c ? (T)0 : c;                                                    \
+            lo = first_above_##SUF(z, 0, K, ci) - 1;                                           \
+            lo = lo < 0 ? 0 : (lo > K - 2 ? K - 2 : lo);                                       \
+            T f = (c - z[lo]) / (z[lo + 1] - z[lo]);                                           \
+            *frac = f < 0 ? 0 : (f > 1 ? 1 : f); /* NaN stays NaN */                           \
+        }                                                                                      \
+        return lo;                                                                             \
+    }                                                                                          \
+                                                                                               \
+    static double targets_part_##SUF(const void *p, int64_t r0, int64_t r1) {                  \
+        const job_##SUF *a = (const job_##SUF *)p;                                             \
+        const int64_t K = a->K, k = a->k;                                                      \
+        double total = 0.0;                                                                    \
+        int64_t nans = 0;                                                                      \
+        T buf[HLG_MAX_WINDOW + 1];                                                             \
+        for (int64_t n = r0; n < r1; ++n) {                                                    \
+            T v = a->tgt[n];                                                                   \
+            nans += v != v;                                                                    \
+            const T r = row_scale_##SUF(a, n);                                                 \
+            const T *l = a->logits + n * K;                                                    \
+            T *d = a->grad ? a->grad + n * K : NULL;                                           \
+            T out;                                                                             \
+            if (a->kind == HLG_TARGET_GAUSS) {                                                 \
+                const int64_t s = gauss_row_##SUF(&v, a->support, K, k, a->uniform, a->lo,     \
+                                                  a->inv_width);                               \
+                erf_edges_##SUF(a->support + s, k + 1, v, (T)a->c, buf);                       \
+                out = ce_row_##SUF(l, K, buf, 1, -r / (buf[k] - buf[0]), k, s, d);             \
+            } else {                                                                           \
+                T frac;                                                                        \
+                const int64_t lo = two_hot_pair_##SUF(v, a->support, K, a->uniform, a->lo,     \
+                                                      a->inv_width, &frac);                    \
+                buf[0] = -r * (1 - frac);                                                      \
+                buf[1] = -r * frac;                                                            \
+                out = ce_row_##SUF(l, K, buf, 0, 1, 2, lo, d);                                 \
+            }                                                                                  \
+            if (a->rows) a->rows[n] = out;                                                     \
+            total += (double)out;                                                              \
+        }                                                                                      \
+        if (nans) __atomic_fetch_add(a->nans, nans, __ATOMIC_RELAXED);                         \
+        return total;                                                                          \
+    }                                                                                          \
+                                                                                               \
+    /* The cross-entropy of hlg_ce_forward with each row's target built in the row from the    \
+     * raw target y[n] (kind HLG_TARGET_GAUSS or HLG_TARGET_TWO_HOT): no target array at all.  \
+     * Gauss: `support` the K + 1 edges, `window` <= HLG_MAX_WINDOW bins per row (K for all),  \
+     * c = 1 / (sigma sqrt 2), `lo`/`inv_width` the uniform edges' origin and inverse width.   \
+     * Two-Hot: `support` the K atoms, `lo`/`inv_width` their origin and inverse spacing.      \
+     * Adds the number of NaN targets (their rows come out NaN) to *nans. */                   \
+    HLG_API double hlg_ce_targets_##SUF(const T *logits, int64_t n, int64_t K, int kind,       \
+                                        const T *y, const T *support, int64_t window,          \
+                                        double c, int uniform, double lo, double inv_width,    \
+                                        const T *rowf, double scale, T *rows, T *grad,         \
+                                        int64_t *nans, int nthreads) {                         \
+        if (kind == HLG_TARGET_GAUSS) {                                                        \
+            if (window > K) window = K;                                                        \
+            if (window > HLG_MAX_WINDOW) return NAN; /* the caller checks; never reached */    \
+        } else {                                                                               \
+            window = 2;                                                                        \
+        }                                                                                      \
+        const job_##SUF a = {logits, K, NULL, y, window, kind, rowf, (T)scale, rows, grad,     \
+                             support, uniform, c, lo, inv_width, nans};                        \
+        return hlg_for_rows(targets_part_##SUF, &a, n, nthreads);                              \
+    }                                                                                          \
     /* The clipped HL-Gauss target's first step (paper §3.1): per target, its window's first   \
      * bin start[n] (not written when window == K) and standardised edges                      \
      * x[n, j] = (edges[start + j] - y) * c, c = 1 / (sigma sqrt 2), j = 0..window; the caller \
@@ -527,135 +636,15 @@ HLG_WINDOW_DOT(double, f64)
         return (double)nans; /* exact: counts stay far below 2^53 */                           \
     }                                                                                          \
                                                                                                \
-    HLG_API int64_t hlg_gauss_edges_##SUF(const T *y, int64_t n, const T *edges, int64_t K,     \
+    HLG_API int64_t hlg_gauss_edges_##SUF(const T *y, int64_t n, const T *edges, int64_t K,    \
                                           int64_t window, double c, int uniform, double lo,    \
                                           double inv_width, int64_t *start, T *x,              \
                                           int nthreads) {                                      \
-        const edges_args_##SUF a = {y, edges, K, window, c, uniform, lo, inv_width, start, x};  \
-        return (int64_t)hlg_for_rows(gauss_edges_part_##SUF, &a, n, nthreads);                          \
-    }                                                                                          \
-                                                                                               \
-    /* The whole clipped HL-Gauss target as dense weights for a small batch:                   \
-     * nw[n, :] = -r_n p_n (r_n = rows[n], or scale when rows is NULL), with the Gaussian's    \
-     * erf differences in the window around y renormalised, and exact zeros elsewhere (beyond  \
-     * the window the masses are below float32 resolution). Returns the number of NaN targets. */ \
-    HLG_API int64_t hlg_gauss_dense_##SUF(const T *y, int64_t n, const T *edges, int64_t K,     \
-                                          int64_t window, double c, int uniform, double lo,    \
-                                          double inv_width, const T *rowf, double scale,       \
-                                          T *nw) {                                             \
-        int64_t nans = 0;                                                                      \
-        if (window > K) window = K;                                                            \
-        for (int64_t i = 0; i < n; ++i) {                                                      \
-            T v = y[i];                                                                        \
-            nans += v != v;                                                                    \
-            const int64_t s = gauss_row_##SUF(&v, edges, K, window, uniform, lo, inv_width);   \
-            T *out = nw + i * K;                                                               \
-            memset(out, 0, (size_t)K * sizeof(T));                                             \
-            T eb[64], first = 0, prev = 0; /* erf of the window's edges, 64 at a time */       \
-            for (int64_t j0 = 0; j0 <= window; j0 += 64) {                                     \
-                const int64_t m = window + 1 - j0 < 64 ? window + 1 - j0 : 64;                 \
-                erf_edges_##SUF(edges + s + j0, m, v, (T)c, eb);                               \
-                for (int64_t j = 0; j < m; ++j) {                                              \
-                    if (j0 + j == 0) {                                                         \
-                        first = prev = eb[0];                                                  \
-                        continue;                                                              \
-                    }                                                                          \
-                    out[s + j0 + j - 1] = eb[j] - prev;                                        \
-                    prev = eb[j];                                                              \
-                }                                                                              \
-            }                                                                                  \
-            const T f = -(rowf ? rowf[i] : (T)scale) / (prev - first);                         \
-            for (int64_t j = 0; j < window; ++j) out[s + j] *= f;                              \
-        }                                                                                      \
-        return nans;                                                                           \
+        const edges_args_##SUF a = {y, edges, K, window, c, uniform, lo, inv_width, start, x}; \
+        return (int64_t)hlg_for_rows(gauss_edges_part_##SUF, &a, n, nthreads);                 \
     }
-
-/* First index i in [lo, hi) with a[i] > v (hi if none), for increasing a: a binary search,
- * torch.bucketize(v, a[lo:hi], right=True) + lo. */
-#define HLG_SEARCH(T, SUF)                                                                     \
-    HLG_INLINE int64_t first_above_##SUF(const T *a, int64_t lo, int64_t hi, T v) {            \
-        while (lo < hi) {                                                                      \
-            const int64_t mid = lo + (hi - lo) / 2;                                            \
-            if (a[mid] <= v)                                                                   \
-                lo = mid + 1;                                                                  \
-            else                                                                               \
-                hi = mid;                                                                      \
-        }                                                                                      \
-        return lo;                                                                             \
-    }
-HLG_SEARCH(float, f32)
-HLG_SEARCH(double, f64)
-
-/* Two-Hot target (paper §3.1; MuZero): y clamped into [z_0, z_{K-1}] splits its mass between
- * the two atoms around it, p_lo = (z_hi - y) / (z_hi - z_lo), p_hi = 1 - p_lo. Writes
- * nw = -r_n (p_lo, p_hi) at start[n] = lo as a window of 2 (w (n, 2), start), or densely into
- * dense (n, K) when it is not NULL. Uniform atoms (`uniform` != 0) locate the pair as
- * floor((y - z0) * inv_spacing), others by binary search. Returns the number of NaN targets. */
-#define HLG_TWO_HOT(T, SUF)                                                                    \
-    typedef struct {                                                                           \
-        const T *y, *z;                                                                        \
-        int64_t K;                                                                             \
-        int uniform;                                                                           \
-        double z0, inv_spacing;                                                                \
-        const T *rowf;                                                                         \
-        double scale;                                                                          \
-        int64_t *start;                                                                        \
-        T *w, *dense;                                                                          \
-    } two_hot_args_##SUF;                                                                      \
-                                                                                               \
-    static double two_hot_part_##SUF(const void *p, int64_t r0, int64_t r1) {                  \
-        const two_hot_args_##SUF *a = (const two_hot_args_##SUF *)p;                           \
-        const T *y = a->y, *z = a->z, *rowf = a->rowf;                                         \
-        const int64_t K = a->K;                                                                \
-        const int uniform = a->uniform;                                                        \
-        const double z0 = a->z0, inv_spacing = a->inv_spacing, scale = a->scale;               \
-        int64_t *start = a->start;                                                             \
-        T *w = a->w, *dense = a->dense;                                                        \
-        int64_t nans = 0;                                                                      \
-        for (int64_t i = r0; i < r1; ++i) {                                                    \
-            const T v = y[i];                                                                  \
-            nans += v != v;                                                                    \
-            int64_t lo;                                                                        \
-            T frac;                                                                            \
-            if (uniform) {                                                                     \
-                T pos = (v - (T)z0) * (T)inv_spacing;                                          \
-                pos = pos < 0 ? 0 : (pos > (T)(K - 1) ? (T)(K - 1) : pos);                     \
-                const T fl = pos != pos ? (T)0 : floor(pos);                                   \
-                lo = (int64_t)fl > K - 2 ? K - 2 : (int64_t)fl;                                \
-                frac = pos - (T)lo;                                                            \
-            } else {                                                                           \
-                T c = v < z[0] ? z[0] : (v > z[K - 1] ? z[K - 1] : v);                         \
-                const T ci = c != c ? (T)0 : c;                                                \
-                lo = first_above_##SUF(z, 0, K, ci) - 1;                                       \
-                lo = lo < 0 ? 0 : (lo > K - 2 ? K - 2 : lo);                                   \
-                frac = (c - z[lo]) / (z[lo + 1] - z[lo]);                                      \
-                frac = frac < 0 ? 0 : (frac > 1 ? 1 : frac); /* NaN stays NaN */               \
-            }                                                                                  \
-            const T r = -(rowf ? rowf[i] : (T)scale);                                          \
-            if (dense) {                                                                       \
-                T *out = dense + i * K;                                                        \
-                memset(out, 0, (size_t)K * sizeof(T));                                         \
-                out[lo] = r * (1 - frac);                                                      \
-                out[lo + 1] = r * frac;                                                        \
-            } else {                                                                           \
-                start[i] = lo;                                                                 \
-                w[2 * i] = r * (1 - frac);                                                     \
-                w[2 * i + 1] = r * frac;                                                       \
-            }                                                                                  \
-        }                                                                                      \
-        return (double)nans;                                                                   \
-    }                                                                                          \
-                                                                                               \
-    HLG_API int64_t hlg_two_hot_##SUF(const T *y, int64_t n, const T *z, int64_t K,            \
-                                      int uniform, double z0, double inv_spacing,              \
-                                      const T *rowf, double scale, int64_t *start, T *w,       \
-                                      T *dense, int nthreads) {                                \
-        const two_hot_args_##SUF a = {y, z, K, uniform, z0, inv_spacing, rowf, scale,          \
-                                      start, w, dense};                                        \
-        return (int64_t)hlg_for_rows(two_hot_part_##SUF, &a, n, nthreads);                              \
-    }
-HLG_TWO_HOT(float, f32)
-HLG_TWO_HOT(double, f64)
+HLG_ROW_KERNELS(float, f32)
+HLG_ROW_KERNELS(double, f64)
 
 /* C51's projection (paper eq. 3.4; Bellemare et al. 2017): atom j of row n moves to
  * Tz = clamp(r_n + g_n z_j, z_0, z_{K-1}), g_n = gamma_n (1 - done_n), and its probability
@@ -714,11 +703,8 @@ HLG_TWO_HOT(double, f64)
 HLG_C51(float, f32)
 HLG_C51(double, f64)
 
-HLG_ROW_KERNELS(float, f32)
-HLG_ROW_KERNELS(double, f64)
-
 /* ABI version: bump when a signature changes; the loader refuses a mismatch. */
-HLG_API int hlg_abi_version(void) { return 12; }
+HLG_API int hlg_abi_version(void) { return 13; }
 
 /* Vector width this build was compiled for (4, 8 or 16 float lanes). */
 HLG_API int hlg_lanes(void) { return W; }
