@@ -245,6 +245,10 @@ def usable(logits: Tensor) -> bool:
 #: 2 threads on the development VM:
 #: HL-Gauss standardised edges (rows x (window + 1)), C51 probabilities (N x K).
 _TARGET_GRAIN = {"gauss_edges": 1 << 13, "c51_project": 1 << 11}
+#: Logits per thread of the cross-entropy with targets built in the rows: HL-Gauss's erf makes
+#: its rows dearer, and 2 threads pay from 16K logits (0.79x the 1-thread time at 26K, 0.69x
+#: at 104K on the development VM); Two-Hot's are like the plain cross-entropy's.
+_ROW_TARGET_GRAIN = {_TARGET_GAUSS: 1 << 13, _TARGET_TWO_HOT: OPENMP_GRAIN_LOGITS}
 
 
 def _threads(work: int, grain: int = OPENMP_GRAIN_LOGITS) -> int:
@@ -457,7 +461,7 @@ class _NativeRowTargetCrossEntropy(torch.autograd.Function):
             _ptr(out),
             _ptr(grad),
             ctypes.addressof(nans),
-            _threads(logits.numel()),
+            _threads(logits.numel(), _ROW_TARGET_GRAIN[spec.kind]),
         )
         spec.nans = nans.value
         ctx.grad, ctx.per_row = grad, per_row
