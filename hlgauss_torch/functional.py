@@ -71,6 +71,8 @@ def _eager() -> bool:
 
 
 def _compute_dtype(dtype: torch.dtype) -> torch.dtype:
+    if dtype is torch.float32 or dtype is torch.float64:  # the common case, without a call
+        return dtype
     if not dtype.is_floating_point:
         return torch.float32
     return torch.promote_types(dtype, torch.float32)
@@ -133,7 +135,9 @@ def _prepare_target(
     validate_args: bool,
 ) -> tuple[Tensor, Tensor | None, Tensor | None]:
     """Shapes ``target``/``mask``/``weight`` to ``batch`` and applies the NaN policy."""
-    target = _as_batch(target, batch, "target").detach()
+    target = _as_batch(target, batch, "target")
+    if target.requires_grad:  # no gradient flows into the target
+        target = target.detach()
     mask, weight = _prepare_mask(batch, mask, weight)
     if nan_policy == "ignore":
         finite = ~torch.isnan(target)
@@ -198,11 +202,14 @@ NATIVE_ROW_MAX_LOGITS = 1 << 19
 _SCATTER_CHUNK_FRACTION = 16  # the backward's int64 window index stays <= 1/8 of the logits
 
 
+_NO_CONTEXT = contextlib.nullcontext()  # reusable: it holds no state
+
+
 def _no_autocast(device_type: str) -> contextlib.AbstractContextManager[Any]:
     """Disables autocast inside the loss (computations stay in >= float32) when it is on."""
     if torch.is_autocast_enabled(device_type):
         return torch.autocast(device_type=device_type, enabled=False)
-    return contextlib.nullcontext()
+    return _NO_CONTEXT
 
 
 class _WindowCrossEntropy(torch.autograd.Function):
@@ -603,11 +610,12 @@ def hl_gauss_loss(
     batch = logits.shape[:-1]
     dtype = _compute_dtype(logits.dtype)
     # the native kernel builds the clipped target itself and counts NaN targets on the way
-    fused = out_of_range == "clip" and _native.usable_for(logits.device.type, dtype)
+    device_type = logits.device.type
+    fused = out_of_range == "clip" and _native.usable_for(device_type, dtype)
     target, mask, weight = _prepare_target(
         target, batch, mask, weight, nan_policy, validate_args and not fused
     )
-    with _no_autocast(logits.device.type):
+    with _no_autocast(device_type):
         flat = _flat_logits(logits, num_bins, dtype, mask)
         t = _flat_target(target, dtype)
         if mask is not None:
@@ -743,12 +751,13 @@ def two_hot_loss(
     _check_bins(logits, locations.numel())
     batch = logits.shape[:-1]
     dtype = _compute_dtype(logits.dtype)
-    fused = _native.usable_for(logits.device.type, dtype)  # C target, NaN count on the way
+    device_type = logits.device.type
+    fused = _native.usable_for(device_type, dtype)  # C target, NaN count on the way
     target, mask, weight = _prepare_target(
         target, batch, mask, weight, nan_policy, validate_args and not fused
     )
     num_bins = locations.numel()
-    with _no_autocast(logits.device.type):
+    with _no_autocast(device_type):
         flat = _flat_logits(logits, num_bins, dtype, mask)
         t = _flat_target(target, dtype)
         if mask is not None:

@@ -403,27 +403,39 @@ def _scalar_value(g: Tensor) -> float:
 
 
 class _RowTarget:
-    """A target that ``hlg_ce_targets`` builds inside each row from the raw targets."""
+    """One call's target for ``hlg_ce_targets``, which builds it inside each row from ``y``.
 
-    __slots__ = ("c", "inv_width", "kind", "lo", "nans", "support", "uniform", "window")
+    Carries everything but the logits, so that the autograd function takes two arguments
+    (each argument of ``Function.apply`` costs about 0.4 us); ``nans`` is set by the call.
+    """
+
+    __slots__ = (
+        "c", "inv_width", "kind", "lo", "nans", "per_row", "rows", "scale", "support",
+        "uniform", "window", "y",
+    )  # fmt: skip
 
     def __init__(
         self,
         kind: int,
+        y: Tensor,
         support: Tensor,
         window: int,
         c: float,
         uniform: tuple[float, float] | None,
+        rows: Tensor | None,
+        scale: float,
+        per_row: bool,
     ) -> None:
-        self.kind, self.support, self.window, self.c = kind, support, window, c
+        self.kind, self.y, self.support, self.window, self.c = kind, y, support, window, c
         self.uniform = int(uniform is not None)
         self.lo, spacing = uniform if uniform is not None else (0.0, 1.0)
         self.inv_width = 1.0 / spacing
+        self.rows, self.scale, self.per_row = rows, scale, per_row
         self.nans = 0
 
 
 class _NativeRowTargetCrossEntropy(torch.autograd.Function):
-    """:class:`_NativeCrossEntropy` with each row's target built in the kernel from ``y (N,)``.
+    """:class:`_NativeCrossEntropy` with each row's target built in the kernel from ``spec.y``.
 
     HL-Gauss (clipped) or Two-Hot, as ``spec`` says: no target array is allocated, so the
     gradient is the only buffer of the logits' size, and the whole loss is one kernel call.
@@ -431,17 +443,9 @@ class _NativeRowTargetCrossEntropy(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(  # type: ignore[override]
-        ctx: Any,
-        logits: Tensor,
-        y: Tensor,
-        spec: _RowTarget,
-        rows: Tensor | None,
-        scale: float,
-        per_row: bool,
-    ) -> Tensor:
+    def forward(ctx: Any, logits: Tensor, spec: _RowTarget) -> Tensor:  # type: ignore[override]
         n, num_bins = logits.shape
-        out = torch.empty(n, dtype=logits.dtype) if per_row else None
+        out = torch.empty(n, dtype=logits.dtype) if spec.per_row else None
         grad = torch.empty_like(logits) if ctx.needs_input_grad[0] else None
         nans = ctypes.c_int64(0)
         total = _KERNELS[logits.dtype]["ce_targets"](
@@ -449,29 +453,29 @@ class _NativeRowTargetCrossEntropy(torch.autograd.Function):
             n,
             num_bins,
             spec.kind,
-            y.data_ptr(),
+            spec.y.data_ptr(),
             spec.support.data_ptr(),
             spec.window,
             spec.c,
             spec.uniform,
             spec.lo,
             spec.inv_width,
-            _ptr(rows),
-            scale,
+            _ptr(spec.rows),
+            spec.scale,
             _ptr(out),
             _ptr(grad),
             ctypes.addressof(nans),
             _threads(logits.numel(), _ROW_TARGET_GRAIN[spec.kind]),
         )
         spec.nans = nans.value
-        ctx.grad, ctx.per_row = grad, per_row
+        ctx.grad, ctx.per_row = grad, spec.per_row
         if out is not None:
             return out
         return torch.full((), total, dtype=logits.dtype)
 
     @staticmethod
     def backward(ctx: Any, g: Tensor) -> tuple[Tensor | None, ...]:  # type: ignore[override]
-        return _backward(ctx, g, 6)
+        return _backward(ctx, g, 2)
 
 
 def cross_entropy(logits: Tensor, start: Tensor | None, nw: Tensor, per_row: bool) -> Tensor:
@@ -593,12 +597,11 @@ def row_target_cross_entropy(
     dtype = logits.dtype
     y, z, rows, _, _ = _target_inputs(target, support, uniform, rows, dtype)
     if kind == "hl_gauss":
-        spec = _RowTarget(
-            _TARGET_GAUSS, z, min(window, logits.shape[1]), _INV_SQRT2 / sigma, uniform
-        )
+        window, c, code = min(window, logits.shape[1]), _INV_SQRT2 / sigma, _TARGET_GAUSS
     else:
-        spec = _RowTarget(_TARGET_TWO_HOT, z, 2, 0.0, uniform)
-    out = _NativeRowTargetCrossEntropy.apply(logits, y, spec, rows, scale, per_row)
+        window, c, code = 2, 0.0, _TARGET_TWO_HOT
+    spec = _RowTarget(code, y, z, window, c, uniform, rows, scale, per_row)
+    out = _NativeRowTargetCrossEntropy.apply(logits, spec)
     return out, spec.nans
 
 
