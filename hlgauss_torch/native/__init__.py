@@ -16,6 +16,11 @@ On CPU float32/float64 tensors the losses' target constructions and their cross-
   ``functional.NATIVE_MIN_LOGITS`` logits; below it PyTorch's own ``log_softmax`` autograd
   costs less.
 
+The native losses are differentiable once: ``autograd.grad(..., create_graph=True)`` gives
+the right first-order gradient, and differentiating that gradient again raises an error that
+says what to do (with :func:`set_enabled` ``(False)`` batches up to
+``functional.DENSE_MAX_LOGITS`` logits are twice differentiable in pure PyTorch).
+
 Results agree with the pure-PyTorch path to float32 rounding (the test suite runs the loss
 tests on both paths against the same float64 references). The kernels are compiled at install
 time (``hatch_build.py``, once per x86-64 level) and loaded with ``ctypes``; when they are
