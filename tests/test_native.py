@@ -683,3 +683,22 @@ def test_create_graph_gives_first_order_gradients_and_refuses_a_second() -> None
     finally:
         native.set_enabled(previous)
     assert torch.isfinite(hvp).all() and hvp.abs().sum() > 0
+
+
+def test_row_target_window_limit_is_checked() -> None:
+    edges = torch.linspace(-1.0, 1.0, 302)
+    logits, y = torch.zeros(3, 301), torch.zeros(3)
+    with pytest.raises(ValueError, match="MAX_ROW_WINDOW"):
+        native.row_target_cross_entropy(
+            logits, y, "hl_gauss", edges, None, None, 1.0, False, sigma=0.5, window=301
+        )
+    # the loss itself takes the window-edges path for such windows, with the same result
+    wide = HLGaussLoss(support=edges, sigma=0.5)
+    assert wide._window > native.MAX_ROW_WINDOW
+    out = wide(logits, y)
+    previous = native.set_enabled(False)
+    try:
+        ref = wide(logits, y)
+    finally:
+        native.set_enabled(previous)
+    torch.testing.assert_close(out, ref, rtol=1e-6, atol=1e-6)

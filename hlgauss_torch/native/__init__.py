@@ -603,6 +603,11 @@ def row_target_cross_entropy(
     y, z, rows, _, _ = _target_inputs(target, support, uniform, rows, dtype)
     if kind == "hl_gauss":
         window, c, code = min(window, logits.shape[1]), _INV_SQRT2 / sigma, _TARGET_GAUSS
+        if window > MAX_ROW_WINDOW:
+            raise ValueError(
+                f"window={window} bins per row exceeds MAX_ROW_WINDOW={MAX_ROW_WINDOW}; use "
+                "hl_gauss_cross_entropy, which takes any window"
+            )
     else:
         window, c, code = 2, 0.0, _TARGET_TWO_HOT
     spec = _RowTarget(code, y, z, window, c, uniform, rows, scale, per_row)
