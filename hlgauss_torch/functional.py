@@ -317,10 +317,9 @@ def _dense_cross_entropy(flat: Tensor, p: Tensor, fold: _Folded, inplace: bool =
     The native kernel for large batches, else log_softmax + dot: the fewest autograd nodes,
     which is what small batches pay for.
     """
-    nw = fold.scaled(p, inplace)
-    if flat.numel() >= NATIVE_MIN_LOGITS and _native.usable(flat):
-        return _native.cross_entropy(flat, None, nw, fold.per_row)
-    return _logp_dot(flat, nw, fold.per_row)
+    if flat.numel() >= NATIVE_MIN_LOGITS and _native.usable(flat):  # p as it is, no copy
+        return _native.probs_cross_entropy(flat, p, fold.rows, fold.scale or 1.0, fold.per_row)
+    return _logp_dot(flat, fold.scaled(p, inplace), fold.per_row)
 
 
 def _logp_dot(flat: Tensor, nw: Tensor, per_row: bool) -> Tensor:

@@ -320,7 +320,8 @@ def test_environment_variable_disables_loading() -> None:
 
 def test_functional_losses_use_it(monkeypatch: pytest.MonkeyPatch) -> None:
     calls: list[str] = []
-    for name in ("cross_entropy", "hl_gauss_cross_entropy", "row_target_cross_entropy"):
+    names = ("cross_entropy", "probs_cross_entropy", "hl_gauss_cross_entropy")
+    for name in (*names, "row_target_cross_entropy"):
         original = getattr(native, name)
 
         def spy(*args: object, _f: object = original, _n: str = name, **kw: object) -> object:
@@ -340,8 +341,9 @@ def test_functional_losses_use_it(monkeypatch: pytest.MonkeyPatch) -> None:
     # edges first from NATIVE_ROW_MAX_LOGITS); a CE against given probabilities needs the
     # native kernel only from NATIVE_MIN_LOGITS
     row = "row_target_cross_entropy"
-    small_calls, large_calls = [row, row], [row, row, "cross_entropy"]
-    assert calls == [*small_calls, *large_calls, "hl_gauss_cross_entropy", row, "cross_entropy"]
+    probs = "probs_cross_entropy"
+    small_calls, large_calls = [row, row], [row, row, probs]
+    assert calls == [*small_calls, *large_calls, "hl_gauss_cross_entropy", row, probs]
 
 
 def _row_ce(
@@ -702,3 +704,50 @@ def test_row_target_window_limit_is_checked() -> None:
     finally:
         native.set_enabled(previous)
     torch.testing.assert_close(out, ref, rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("factors", ["scale", "rows", "per_row"])
+def test_probability_targets_are_scaled_in_the_kernel(dtype: torch.dtype, factors: str) -> None:
+    """Dense probabilities with the reduction's row factors applied in C (no scaled copy)."""
+    g = torch.Generator().manual_seed(12)
+    n, k = 37, 51
+    logits = (3 * torch.randn(n, k, generator=g)).to(dtype)
+    p = torch.softmax(2 * torch.randn(n, k, generator=g), -1).to(dtype)
+    r = torch.rand(n, generator=g).to(dtype)
+    rows, scale, per_row = {
+        "scale": (None, 0.25, False),
+        "rows": (r, 1.0, False),
+        "per_row": (None, 1.0, True),
+    }[factors]
+    factor = r if factors == "rows" else torch.full((n,), scale, dtype=dtype)
+    x = logits.clone().requires_grad_()
+    out = native.probs_cross_entropy(x, p, rows, scale, per_row)
+    (grad,) = torch.autograd.grad(out.sum(), x)
+    ref = _ref(logits, None, -factor.unsqueeze(-1) * p, per_row=per_row)
+    x64 = logits.double().requires_grad_()
+    (ref_grad,) = torch.autograd.grad(
+        _ref(x64, None, -factor.unsqueeze(-1) * p, per_row=per_row).sum(), x64
+    )
+    tol = 1e-12 if dtype == torch.float64 else 2e-6
+    torch.testing.assert_close(out.double(), ref, rtol=tol, atol=tol)
+    torch.testing.assert_close(grad.double(), ref_grad, rtol=tol, atol=tol)
+    if dtype == torch.float64:
+        assert torch.autograd.gradcheck(
+            lambda t: native.probs_cross_entropy(t, p, rows, scale, per_row), (x64,)
+        )
+
+
+def test_peak_memory_of_a_probability_target_from_the_native_threshold() -> None:
+    # from NATIVE_MIN_LOGITS the given probabilities are read as they are (no scaled copy);
+    # below it PyTorch's log_softmax autograd is faster and keeps its log-probabilities
+    n = F.NATIVE_MIN_LOGITS // 51 + 1
+    logits = torch.randn(n, 51, requires_grad=True)
+    p = torch.softmax(torch.randn(n, 51), -1)
+
+    def step() -> None:
+        F.cross_entropy_with_probs(logits, p).backward()
+        logits.grad = None
+
+    size = logits.numel() * logits.element_size()
+    assert _peak_bytes(step) <= 1.05 * size

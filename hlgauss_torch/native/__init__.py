@@ -51,7 +51,7 @@ from torch import Tensor
 
 __all__ = ["available", "info", "set_enabled"]
 
-_ABI_VERSION = 13
+_ABI_VERSION = 14
 _DIR = Path(__file__).resolve().parent
 #: Logits (rows x bins) per thread when the kernels share torch's OpenMP team: like ATen's
 #: own grain size, at least this many per thread and at most ``torch.get_num_threads()``
@@ -81,7 +81,7 @@ _SIGNATURES: dict[str, tuple[Any, list[Any]]] = {
     "gauss_edges": (_I64, _EDGES_ARGS),
     "c51_project": (None, _C51_ARGS),
 }
-_TARGET_WEIGHTS, _TARGET_ERF, _TARGET_GAUSS, _TARGET_TWO_HOT = 0, 1, 2, 3
+_TARGET_WEIGHTS, _TARGET_ERF, _TARGET_GAUSS, _TARGET_TWO_HOT, _TARGET_PROBS = 0, 1, 2, 3, 4
 #: The most bins per row of a target built inside the cross-entropy (``HLG_MAX_WINDOW``).
 MAX_ROW_WINDOW = 256
 _INV_SQRT2 = 0.7071067811865476
@@ -300,7 +300,8 @@ class _NativeCrossEntropy(torch.autograd.Function):
     reduction's row factors (``-r_n p_n``), ``start (N,)`` its first bin (``None``: dense,
     ``k = K``). ``tgt`` holds ``nw`` itself (``kind`` 0) or, for the clipped HL-Gauss target,
     ``erf`` of the window's standardised edges, ``(N, k + 1)``, with the row factors ``rows
-    (N,)`` or ``scale`` (``kind`` 1; see ``kernels.c``). The gradient is
+    (N,)`` or ``scale`` (``kind`` 1; see ``kernels.c``), or dense probabilities ``p`` with
+    those row factors (``kind`` 4: ``nw = -r_n p_n``). The gradient is
     ``g_n (nw_n - W_n softmax(l_n))`` with ``W_n = sum_j nw[n, j]``.
 
     When the logits need a gradient, the forward computes it for ``g = 1`` in the same pass
@@ -498,6 +499,20 @@ def cross_entropy(logits: Tensor, start: Tensor | None, nw: Tensor, per_row: boo
     if start is not None:
         start = start.to(torch.int64).contiguous()
     return _NativeCrossEntropy.apply(logits, start, nw, _TARGET_WEIGHTS, None, 1.0, per_row)
+
+
+def probs_cross_entropy(
+    logits: Tensor, p: Tensor, rows: Tensor | None, scale: float, per_row: bool
+) -> Tensor:
+    """The native fused cross-entropy against dense target probabilities ``p (N, K)``.
+
+    The reduction's row factors (``rows (N,)``, or ``scale``) are applied in the kernel, so
+    ``p`` is read as it is: the gradient is the only new buffer of the logits' size.
+    """
+    logits = logits.contiguous()
+    p = _dense(p, logits.dtype)
+    rows = None if rows is None else _dense(rows, logits.dtype)
+    return _NativeCrossEntropy.apply(logits, None, p, _TARGET_PROBS, rows, scale, per_row)  # type: ignore[no-any-return]
 
 
 def _target_inputs(

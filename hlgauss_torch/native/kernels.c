@@ -417,6 +417,8 @@ HLG_SEARCH(double, f64)
 
 /* How a row's window of target weights nw[0..k) is given (the `kind` argument):
  *   HLG_TARGET_WEIGHTS  tgt (n, k) holds nw itself, negated and scaled by the caller;
+ *   HLG_TARGET_PROBS    tgt (n, k) holds target probabilities p: nw_j = -r_n p_j (a dense
+ *                       target the caller need not copy to scale);
  *   HLG_TARGET_ERF      tgt (n, k + 1) holds erf of the window's standardised edges (the clipped
  *                       HL-Gauss target, paper §3.1): nw_j = -r_n (E_{j+1} - E_j) / (E_k - E_0),
  *                       with r_n = rows[n], or `scale` when rows is NULL;
@@ -427,22 +429,23 @@ HLG_SEARCH(double, f64)
 #define HLG_TARGET_ERF 1
 #define HLG_TARGET_GAUSS 2
 #define HLG_TARGET_TWO_HOT 3
+#define HLG_TARGET_PROBS 4
 /* the most bins per row a target built in the row may cover (a stack buffer) */
 #define HLG_MAX_WINDOW 256
 
 #define HLG_ROW_KERNELS(T, SUF)                                                                \
     /* sum_j nw_j log_softmax(l)[s + j] for one row, and with d (not NULL) the gradient for an \
-     * upstream gradient of 1 into d, while the row is in cache: nw_j = t[j] (erf == 0), or    \
+     * upstream gradient of 1 into d, while the row is in cache: nw_j = f t[j] (erf == 0), or  \
      * nw_j = f (t[j + 1] - t[j]) from erf edges t[0..k] (erf != 0). */                        \
     HLG_INLINE T weight_##SUF(const T *t, int erf, T f, int64_t j) {                           \
-        return erf ? f * (t[j + 1] - t[j]) : t[j];                                             \
+        return erf ? f * (t[j + 1] - t[j]) : f * t[j];                                         \
     }                                                                                          \
     HLG_INLINE T ce_row_##SUF(const T *l, int64_t K, const T *t, int erf, T f, int64_t k,      \
                               int64_t s, T *d) {                                               \
         T m, sum = 0;                                                                          \
         const T logs = lse_row_##SUF(l, K, &m, &sum, d);                                       \
         const T v = erf ? erf_window_dot_##SUF(t, f, l + s, k, m, logs)                        \
-                        : window_dot_##SUF(t, l + s, k, m, logs);                              \
+                        : f * window_dot_##SUF(t, l + s, k, m, logs);                          \
         if (d) { /* d holds exp(l - m) */                                                      \
             T wsum = 0;                                                                        \
             for (int64_t j = 0; j < k; ++j) wsum += weight_##SUF(t, erf, f, j);                \
@@ -481,7 +484,8 @@ HLG_SEARCH(double, f64)
         double total = 0.0;                                                                    \
         for (int64_t n = r0; n < r1; ++n) {                                                    \
             const T *t = a->tgt + n * (k + erf);                                               \
-            const T f = erf ? -row_scale_##SUF(a, n) / (t[k] - t[0]) : (T)1;                   \
+            const T f = erf ? -row_scale_##SUF(a, n) / (t[k] - t[0])                           \
+                            : (a->kind == HLG_TARGET_PROBS ? -row_scale_##SUF(a, n) : (T)1);   \
             T *d = a->grad ? a->grad + n * K : NULL;                                           \
             const T v = ce_row_##SUF(a->logits + n * K, K, t, erf, f, k,                       \
                                      a->start ? a->start[n] : 0, d);                           \
@@ -704,7 +708,7 @@ HLG_C51(float, f32)
 HLG_C51(double, f64)
 
 /* ABI version: bump when a signature changes; the loader refuses a mismatch. */
-HLG_API int hlg_abi_version(void) { return 13; }
+HLG_API int hlg_abi_version(void) { return 14; }
 
 /* Vector width this build was compiled for (4, 8 or 16 float lanes). */
 HLG_API int hlg_lanes(void) { return W; }
