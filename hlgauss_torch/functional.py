@@ -197,7 +197,7 @@ NATIVE_MIN_LOGITS = 16 * 1024
 #: With the native kernels, the HL-Gauss and Two-Hot losses are one kernel call that builds
 #: each row's target in the row. From this many logits HL-Gauss builds its window edges in a
 #: first pass and takes PyTorch's vectorised ``erf`` over all of them, 4-6 % faster there on
-#: the development VM (and 3-22 % slower below it). Two-Hot always builds its pair in the row.
+#: the development VM (and up to 28 % slower below it). Two-Hot always builds its pair in the row.
 NATIVE_ROW_MAX_LOGITS = 1 << 19
 _SCATTER_CHUNK_FRACTION = 16  # the backward's int64 window index stays <= 1/8 of the logits
 

@@ -751,3 +751,23 @@ def test_peak_memory_of_a_probability_target_from_the_native_threshold() -> None
 
     size = logits.numel() * logits.element_size()
     assert _peak_bytes(step) <= 1.05 * size
+
+
+@pytest.mark.parametrize("kind", ["hl_gauss", "two_hot"])
+@pytest.mark.parametrize("per_row", [False, True])
+def test_row_target_gradcheck(kind: str, per_row: bool) -> None:
+    g = torch.Generator().manual_seed(13)
+    n, k = 9, 21
+    x = torch.randn(n, k, generator=g, dtype=torch.float64, requires_grad=True)
+    y = 6 * torch.rand(n, generator=g, dtype=torch.float64) - 3  # some beyond [-2, 2]
+    support = torch.linspace(-2.0, 2.0, k + 1 if kind == "hl_gauss" else k, dtype=torch.float64)
+    spacing = float(support[1] - support[0])
+    rows = None if per_row else torch.rand(n, generator=g, dtype=torch.float64)
+
+    def f(t: Tensor) -> Tensor:
+        out, _ = native.row_target_cross_entropy(
+            t, y, kind, support, (-2.0, spacing), rows, 1.0, per_row, sigma=0.3, window=9
+        )
+        return out
+
+    assert torch.autograd.gradcheck(f, (x,))
