@@ -611,6 +611,16 @@ def test_every_built_variant_matches_the_reference() -> None:
     x64 = logits.double().requires_grad_()
     (ref_grad,) = torch.autograd.grad(_ref(x64, start, nw, per_row=True).sum(), x64)
     grid = torch.linspace(-5.0, 5.0, 200_001)
+    y = 12 * torch.rand(70, generator=torch.Generator().manual_seed(2)) - 6  # some beyond +-5
+    edges, atoms = torch.linspace(-5.0, 5.0, 102), torch.linspace(-5.0, 5.0, 101)
+    p_gauss = F.hl_gauss_probs(y.double(), edges.double(), 0.15)
+    window = F._window_size(0.15, 10.0 / 101, 101)  # 6 sigma on each side
+    # (kind, support, inverse spacing, float64 target, tolerance of the gradient): Two-Hot's
+    # pair split comes from (y - z_0) / spacing in float32, good to about ulp(100) = 8e-6 here
+    row_cases = [
+        (native._TARGET_GAUSS, edges, 101 / 10.0, p_gauss, 3e-7),
+        (native._TARGET_TWO_HOT, atoms, 10.0, F.two_hot_probs(y.double(), atoms.double()), 1e-5),
+    ]
     for path in variants:
         lib = ctypes.CDLL(str(path))
         fwd = lib.hlg_ce_forward_f32
@@ -628,6 +638,19 @@ def test_every_built_variant_matches_the_reference() -> None:
         erf(grid.data_ptr(), grid.numel(), out.data_ptr())
         err = (out.double() - torch.special.erf(grid.double())).abs().max().item()
         assert err < 1e-7, (path.name, err)
+        targets = lib.hlg_ce_targets_f32  # the in-row HL-Gauss and Two-Hot targets
+        targets.restype, targets.argtypes = ctypes.c_double, native._TARGETS_ARGS
+        for kind, support, inv, p, tol in row_cases:
+            rows, grad, nans = torch.empty(70), torch.empty(70, 101), ctypes.c_int64()
+            targets(
+                logits.data_ptr(), 70, 101, kind, y.data_ptr(), support.data_ptr(), window,
+                native._INV_SQRT2 / 0.15, 1, -5.0, inv, None, 1.0, rows.data_ptr(),
+                grad.data_ptr(), ctypes.addressof(nans), 1,
+            )  # fmt: skip
+            target_rows, target_grad = _ce_rows_ref(logits, p)
+            # a row's value is sum_j p_j log q_j with |log q_j| up to about 30 here
+            torch.testing.assert_close(rows.double(), target_rows, rtol=0, atol=30 * tol + 1e-5)
+            torch.testing.assert_close(grad.double(), target_grad, rtol=0, atol=tol)
 
 
 def _peak_bytes(step: Any) -> int:
