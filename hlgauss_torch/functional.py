@@ -668,7 +668,11 @@ def hl_gauss_loss(
 
 
 def _two_hot_sparse(target: Tensor, locations: Tensor) -> tuple[Tensor, Tensor]:
-    """Indices ``(*batch, 2)`` and weights ``(*batch, 2)`` of the Two-Hot distribution."""
+    """Indices ``(*batch, 2)`` and weights ``(*batch, 2)`` of the Two-Hot distribution.
+
+    The pair is found by binary search (one op, exact at atoms, for uniform atoms too) and
+    split by the atoms themselves, so ``p_lo z_lo + p_hi z_hi = y`` up to rounding.
+    """
     dtype = _compute_dtype(target.dtype)
     z = locations.to(dtype)
     k = z.numel()
@@ -732,8 +736,8 @@ def two_hot_loss(
         mask: As in :func:`hl_gauss_loss`.
         nan_policy: As in :func:`hl_gauss_loss`.
         validate_args: As in :func:`hl_gauss_loss`.
-        uniform: ``(locations[0], spacing)`` as Python numbers if the atoms are uniform (a
-            faster path; the module passes it).
+        uniform: ``(locations[0], spacing)`` as Python numbers if the atoms are uniform (the
+            native kernels then locate the pair arithmetically; the module passes it).
 
     Returns:
         The loss in at least float32.
@@ -769,23 +773,13 @@ def two_hot_loss(
             if nans and validate_args and nan_policy == "raise":
                 raise _nan_error(nans)
             return _finish(out, batch, fold, weight, mask)
-        if uniform is not None:  # uniform atoms: locate the pair arithmetically
-            z0, spacing = uniform
-            pos = torch.sub(t, z0).mul_(1.0 / spacing).clamp_(0, num_bins - 1)
-            lower = torch.nan_to_num(pos, nan=0.0).floor_().clamp_(max=num_bins - 2)
-            frac = pos.sub_(lower)
-            lower_idx = lower.long()
-            weights = torch.stack((1.0 - frac, frac), dim=-1)
-        else:
-            index, weights = _two_hot_sparse(t, locations)
-            lower_idx = index[:, 0]
+        index, weights = _two_hot_sparse(t, locations)
         fold = _Folded(flat.shape[0], reduction, weight, mask, dtype)
         if flat.numel() <= DENSE_MAX_LOGITS:
-            index = torch.stack((lower_idx, lower_idx + 1), dim=-1)
             p = torch.zeros_like(flat).scatter_(1, index, weights)
             out = _dense_cross_entropy(flat, p, fold)
         else:
-            out = _window_cross_entropy(flat, lower_idx, weights, fold)
+            out = _window_cross_entropy(flat, index[:, 0], weights, fold)
         return _finish(out, batch, fold, weight, mask)
 
 

@@ -206,6 +206,26 @@ def test_logit_gradient_is_softmax_minus_p_and_gradcheck() -> None:
     assert torch.autograd.gradcheck(lambda v: TwoHotLoss(-3.0, 3.0, 13)(v, t), (x,))
 
 
+@pytest.mark.parametrize(("lo", "hi", "k"), SUPPORTS)
+def test_loss_target_is_exact_at_every_position(lo: float, hi: float, k: int) -> None:
+    """The loss's own target (read from its gradient) against the float64 loop, to float32
+    resolution of the split itself: on atoms, one float32 step either side of them and in
+    between, far from the support's origin too (the split must come from the atoms, not from
+    (y - z_0) / spacing, whose rounding grows with the position)."""
+    loss_fn = TwoHotLoss(lo, hi, k, reduction="sum")
+    z = loss_fn.support
+    inf = torch.tensor(math.inf)
+    y = torch.cat(
+        [z, z.nextafter(-inf), z.nextafter(inf), lo + (hi - lo) * torch.rand(200), z + 0.5]
+    )
+    logits = torch.zeros(y.numel(), k, requires_grad=True)
+    loss_fn(logits, y).backward()
+    p = 1.0 / k - logits.grad.double()  # the gradient is softmax - p, softmax = 1/k
+    atoms = z.double().tolist()
+    ref = np.stack([two_hot_ref(v, atoms) for v in y.double().tolist()])
+    np.testing.assert_allclose(p.numpy(), ref, rtol=0, atol=2e-7)
+
+
 def test_target_is_detached() -> None:
     target = torch.randn(3, requires_grad=True)
     loss = TwoHotLoss(-3.0, 3.0, 13)(torch.randn(3, 13, requires_grad=True), target)

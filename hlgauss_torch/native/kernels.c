@@ -11,9 +11,9 @@
  * in cache (the exponentials are stored and rescaled), so no backward pass over the logits is
  * needed and nothing of size N x K is allocated besides the gradient. hlg_ce_targets builds
  * each row's HL-Gauss or Two-Hot target inside the same pass, from the raw target; the other
- * kernels below build HL-Gauss window edges and C51 targets per row. GNU C (vector extensions) with no
- * dependency on torch: the Python side passes data pointers through ctypes, so one build works
- * with any torch version.
+ * kernels below build HL-Gauss window edges and C51 targets per row. GNU C (vector
+ * extensions) with no dependency on torch: the Python side passes data pointers through
+ * ctypes, so one build works with any torch version.
  *
  * Built by hatch_build.py at install time, once per x86-64 level; hlgauss_torch/native loads
  * the best build the CPU runs and falls back to pure PyTorch when there is none.
@@ -528,26 +528,30 @@ HLG_SEARCH(double, f64)
     }                                                                                          \
                                                                                                \
     /* Two-Hot (paper §3.1; MuZero): y clamped into [z_0, z_{K-1}] splits its mass between the \
-     * two atoms around it, p_lo = (z_hi - y) / (z_hi - z_lo), p_hi = 1 - p_lo. Returns lo and \
-     * sets *frac = p_hi. Uniform atoms (`uniform` != 0) locate the pair as                    \
-     * floor((y - z0) * inv_spacing), others by binary search; NaN stays NaN in *frac. */      \
+     * two atoms around it, p_lo = (z_hi - y) / (z_hi - z_lo), p_hi = 1 - p_lo (so that        \
+     * p_lo z_lo + p_hi z_hi = y). Returns lo and sets *frac = p_hi, from the atoms themselves \
+     * (not from (y - z_0) / spacing, whose rounding grows with the position). Uniform atoms   \
+     * (`uniform` != 0) locate the pair as floor((y - z0) * inv_spacing), corrected by one     \
+     * atom where that rounds across one, others by binary search: both give the pair the      \
+     * search would. NaN stays NaN in *frac. */                                                \
     HLG_INLINE int64_t two_hot_pair_##SUF(T v, const T *z, int64_t K, int uniform, double z0,  \
                                           double inv_spacing, T *frac) {                       \
+        const T c = v < z[0] ? z[0] : (v > z[K - 1] ? z[K - 1] : v);                           \
+        const T ci = c != c ? (T)0 : c;                                                        \
         int64_t lo;                                                                            \
         if (uniform) {                                                                         \
-            T pos = (v - (T)z0) * (T)inv_spacing;                                              \
-            pos = pos < 0 ? 0 : (pos > (T)(K - 1) ? (T)(K - 1) : pos);                         \
-            const T fl = pos != pos ? (T)0 : floor(pos);                                       \
-            lo = (int64_t)fl > K - 2 ? K - 2 : (int64_t)fl;                                    \
-            *frac = pos - (T)lo;                                                               \
+            const T fl = floor((ci - (T)z0) * (T)inv_spacing);                                 \
+            lo = fl < 0 ? 0 : ((int64_t)fl > K - 2 ? K - 2 : (int64_t)fl);                     \
+            if (lo > 0 && ci < z[lo]) /* the product rounded past an atom: as the search */    \
+                --lo;                                                                          \
+            else if (lo < K - 2 && ci >= z[lo + 1])                                            \
+                ++lo;                                                                          \
         } else {                                                                               \
-            T c = v < z[0] ? z[0] : (v > z[K - 1] ? z[K - 1] : v);                             \
-            const T ci = c != c ? (T)0 : c;                                                    \
             lo = first_above_##SUF(z, 0, K, ci) - 1;                                           \
             lo = lo < 0 ? 0 : (lo > K - 2 ? K - 2 : lo);                                       \
-            T f = (c - z[lo]) / (z[lo + 1] - z[lo]);                                           \
-            *frac = f < 0 ? 0 : (f > 1 ? 1 : f); /* NaN stays NaN */                           \
         }                                                                                      \
+        const T f = (c - z[lo]) / (z[lo + 1] - z[lo]); /* in [0, 1] up to rounding */          \
+        *frac = f < 0 ? 0 : (f > 1 ? 1 : f); /* NaN stays NaN */                               \
         return lo;                                                                             \
     }                                                                                          \
                                                                                                \
