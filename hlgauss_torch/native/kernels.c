@@ -609,6 +609,7 @@ HLG_SEARCH(double, f64)
                              support, uniform, c, lo, inv_width, nans};                        \
         return hlg_for_rows(targets_part_##SUF, &a, n, nthreads);                              \
     }                                                                                          \
+                                                                                               \
     /* The clipped HL-Gauss target's first step (paper §3.1): per target, its window's first   \
      * bin start[n] (not written when window == K) and standardised edges                      \
      * x[n, j] = (edges[start + j] - y) * c, c = 1 / (sigma sqrt 2), j = 0..window; the caller \
