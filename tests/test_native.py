@@ -615,11 +615,10 @@ def test_every_built_variant_matches_the_reference() -> None:
     edges, atoms = torch.linspace(-5.0, 5.0, 102), torch.linspace(-5.0, 5.0, 101)
     p_gauss = F.hl_gauss_probs(y.double(), edges.double(), 0.15)
     window = F._window_size(0.15, 10.0 / 101, 101)  # 6 sigma on each side
-    # (kind, support, inverse spacing, float64 target, tolerance of the gradient): Two-Hot's
-    # pair split comes from (y - z_0) / spacing in float32, good to about ulp(100) = 8e-6 here
+    # (kind, support, inverse spacing, float64 target)
     row_cases = [
-        (native._TARGET_GAUSS, edges, 101 / 10.0, p_gauss, 3e-7),
-        (native._TARGET_TWO_HOT, atoms, 10.0, F.two_hot_probs(y.double(), atoms.double()), 1e-5),
+        (native._TARGET_GAUSS, edges, 101 / 10.0, p_gauss),
+        (native._TARGET_TWO_HOT, atoms, 10.0, F.two_hot_probs(y.double(), atoms.double())),
     ]
     for path in variants:
         lib = ctypes.CDLL(str(path))
@@ -640,7 +639,7 @@ def test_every_built_variant_matches_the_reference() -> None:
         assert err < 1e-7, (path.name, err)
         targets = lib.hlg_ce_targets_f32  # the in-row HL-Gauss and Two-Hot targets
         targets.restype, targets.argtypes = ctypes.c_double, native._TARGETS_ARGS
-        for kind, support, inv, p, tol in row_cases:
+        for kind, support, inv, p in row_cases:
             rows, grad, nans = torch.empty(70), torch.empty(70, 101), ctypes.c_int64()
             targets(
                 logits.data_ptr(), 70, 101, kind, y.data_ptr(), support.data_ptr(), window,
@@ -648,9 +647,8 @@ def test_every_built_variant_matches_the_reference() -> None:
                 grad.data_ptr(), ctypes.addressof(nans), 1,
             )  # fmt: skip
             target_rows, target_grad = _ce_rows_ref(logits, p)
-            # a row's value is sum_j p_j log q_j with |log q_j| up to about 30 here
-            torch.testing.assert_close(rows.double(), target_rows, rtol=0, atol=30 * tol + 1e-5)
-            torch.testing.assert_close(grad.double(), target_grad, rtol=0, atol=tol)
+            torch.testing.assert_close(rows.double(), target_rows, rtol=2e-6, atol=1e-5)
+            torch.testing.assert_close(grad.double(), target_grad, rtol=0, atol=3e-7)
 
 
 def _peak_bytes(step: Any) -> int:

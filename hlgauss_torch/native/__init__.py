@@ -427,15 +427,15 @@ class _RowTarget:
         support: Tensor,
         window: int,
         c: float,
-        uniform: tuple[float, float] | None,
+        uniform: bool,
+        lo: float,
+        inv_width: float,
         rows: Tensor | None,
         scale: float,
         per_row: bool,
     ) -> None:
         self.kind, self.y, self.support, self.window, self.c = kind, y, support, window, c
-        self.uniform = int(uniform is not None)
-        self.lo, spacing = uniform if uniform is not None else (0.0, 1.0)
-        self.inv_width = 1.0 / spacing
+        self.uniform, self.lo, self.inv_width = int(uniform), lo, inv_width
         self.rows, self.scale, self.per_row = rows, scale, per_row
         self.nans = 0
 
@@ -615,7 +615,7 @@ def row_target_cross_entropy(
     """
     logits = logits.contiguous()
     dtype = logits.dtype
-    y, z, rows, _, _ = _target_inputs(target, support, uniform, rows, dtype)
+    y, z, rows, lo, inv_width = _target_inputs(target, support, uniform, rows, dtype)
     if kind == "hl_gauss":
         window, c, code = min(window, logits.shape[1]), _INV_SQRT2 / sigma, _TARGET_GAUSS
         if window > MAX_ROW_WINDOW:
@@ -625,7 +625,9 @@ def row_target_cross_entropy(
             )
     else:
         window, c, code = 2, 0.0, _TARGET_TWO_HOT
-    spec = _RowTarget(code, y, z, window, c, uniform, rows, scale, per_row)
+    spec = _RowTarget(
+        code, y, z, window, c, uniform is not None, lo, inv_width, rows, scale, per_row
+    )
     out = _NativeRowTargetCrossEntropy.apply(logits, spec)
     return out, spec.nans
 
