@@ -339,14 +339,24 @@ class _NativeCrossEntropy(torch.autograd.Function):
             _ptr(grad),
             _threads(logits.numel()),
         )
-        ctx.grad, ctx.per_row = grad, per_row
-        if out is not None:
-            return out
-        return torch.full((), total, dtype=logits.dtype)
+        return _forward_result(ctx, grad, per_row, out, total, logits.dtype)
 
     @staticmethod
     def backward(ctx: Any, g: Tensor) -> tuple[Tensor | None, ...]:  # type: ignore[override]
         return _backward(ctx, g, 7)
+
+
+def _forward_result(
+    ctx: Any,
+    grad: Tensor | None,
+    per_row: bool,
+    out: Tensor | None,
+    total: float,
+    dtype: torch.dtype,
+) -> Tensor:
+    """The native Functions' output (per-row values, or the 0-d total); keeps the gradient."""
+    ctx.grad, ctx.per_row = grad, per_row
+    return out if out is not None else torch.full((), total, dtype=dtype)
 
 
 def _backward(ctx: Any, g: Tensor, inputs: int) -> tuple[Tensor | None, ...]:
@@ -474,10 +484,7 @@ class _NativeRowTargetCrossEntropy(torch.autograd.Function):
             _threads(logits.numel(), _ROW_TARGET_GRAIN[spec.kind]),
         )
         spec.nans = nans.value
-        ctx.grad, ctx.per_row = grad, spec.per_row
-        if out is not None:
-            return out
-        return torch.full((), total, dtype=logits.dtype)
+        return _forward_result(ctx, grad, spec.per_row, out, total, logits.dtype)
 
     @staticmethod
     def backward(ctx: Any, g: Tensor) -> tuple[Tensor | None, ...]:  # type: ignore[override]
