@@ -7,7 +7,7 @@ import os
 import platform
 import sys
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -90,3 +90,29 @@ def write_outputs(name: str, quick: bool, payload: dict[str, Any], table_md: str
     stem.with_suffix(".json").write_text(json.dumps(payload, indent=1))
     stem.with_suffix(".md").write_text(table_md)
     return stem
+
+
+def cpu_peak_bytes(step: Callable[[], None]) -> int:
+    """Peak bytes that torch's CPU allocator adds during one call of ``step``.
+
+    ``tracemalloc`` does not see torch's allocations, so ``step`` runs under
+    ``torch.profiler`` with ``profile_memory=True``: every allocation and free is an event with
+    its size, and the running sum over them in time order peaks at the answer. Warm ``step``
+    first (caches, lazy initialisation).
+    """
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU], profile_memory=True) as prof:
+        step()
+    stack = list(prof.profiler.kineto_results.experimental_event_tree())  # type: ignore[union-attr]
+    allocs = []
+    while stack:
+        e = stack.pop()
+        if e.tag.name == "Allocation":
+            allocs.append((e.start_time_ns, int(e.extra_fields.alloc_size)))
+        stack.extend(e.children)
+    cur = peak = 0
+    for _, size in sorted(allocs):
+        cur += size
+        peak = max(peak, cur)
+    return peak

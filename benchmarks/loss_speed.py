@@ -58,6 +58,7 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 import hlgauss_torch  # noqa: E402
+from benchmarks._common import cpu_peak_bytes  # noqa: E402
 from hlgauss_torch import HLGaussLoss, TwoHotLoss, native  # noqa: E402
 from hlgauss_torch import functional as HF  # noqa: E402
 
@@ -364,23 +365,7 @@ def peak_memory(step: Callable[[], None], device: torch.device) -> int | None:
         _sync(device)
         return int(torch.cuda.max_memory_allocated(device) - base)
     try:
-        from torch.profiler import ProfilerActivity, profile
-
-        with profile(activities=[ProfilerActivity.CPU], profile_memory=True) as prof:
-            step()
-        roots = prof.profiler.kineto_results.experimental_event_tree()  # type: ignore[union-attr]
-        stack, allocs = list(roots), []
-        while stack:
-            e = stack.pop()
-            if e.tag.name == "Allocation":
-                allocs.append((e.start_time_ns, int(e.extra_fields.alloc_size)))
-            stack.extend(e.children)
-        allocs.sort()
-        cur = peak = 0
-        for _, size in allocs:
-            cur += size
-            peak = max(peak, cur)
-        return peak
+        return cpu_peak_bytes(step)
     except Exception as exc:  # pragma: no cover - profiler internals changed
         print(f"  peak memory unavailable: {exc!r}", file=sys.stderr)
         return None

@@ -20,6 +20,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from torch import Tensor
 
+from benchmarks._common import cpu_peak_bytes
 from hlgauss_torch import HLGaussLoss, TwoHotLoss, native
 from hlgauss_torch import functional as F
 
@@ -368,7 +369,7 @@ def _row_ce(
 def _ce_rows_ref(logits: Tensor, p: Tensor) -> tuple[Tensor, Tensor]:
     """Per-row ``-sum p log_softmax(l)`` and the gradient of their sum, in float64."""
     x = logits.double().requires_grad_()
-    rows = -(p.double() * torch.log_softmax(x, -1)).sum(-1)
+    rows = _ref(x, None, -p.double(), per_row=True)
     (grad,) = torch.autograd.grad(rows.sum(), x)
     return rows.detach(), grad
 
@@ -652,24 +653,8 @@ def test_every_built_variant_matches_the_reference() -> None:
 
 
 def _peak_bytes(step: Any) -> int:
-    """Peak bytes that torch's CPU allocator holds during ``step()`` beyond what it held before."""
-    from torch.profiler import ProfilerActivity, profile
-
     step()  # warm
-    with profile(activities=[ProfilerActivity.CPU], profile_memory=True) as prof:
-        step()
-    stack = list(prof.profiler.kineto_results.experimental_event_tree())  # type: ignore[union-attr]
-    allocs = []
-    while stack:
-        e = stack.pop()
-        if e.tag.name == "Allocation":
-            allocs.append((e.start_time_ns, int(e.extra_fields.alloc_size)))
-        stack.extend(e.children)
-    cur = peak = 0
-    for _, size in sorted(allocs):
-        cur += size
-        peak = max(peak, cur)
-    return peak
+    return cpu_peak_bytes(step)
 
 
 @pytest.mark.parametrize("make", [HLGaussLoss, TwoHotLoss], ids=["hl_gauss", "two_hot"])
@@ -745,15 +730,13 @@ def test_probability_targets_are_scaled_in_the_kernel(dtype: torch.dtype, factor
     x = logits.clone().requires_grad_()
     out = native.probs_cross_entropy(x, p, rows, scale, per_row)
     (grad,) = torch.autograd.grad(out.sum(), x)
-    ref = _ref(logits, None, -factor.unsqueeze(-1) * p, per_row=per_row)
-    x64 = logits.double().requires_grad_()
-    (ref_grad,) = torch.autograd.grad(
-        _ref(x64, None, -factor.unsqueeze(-1) * p, per_row=per_row).sum(), x64
-    )
+    ref_rows, ref_grad = _ce_rows_ref(logits, factor.unsqueeze(-1) * p)  # r_n CE_n per row
+    ref = ref_rows if per_row else ref_rows.sum()
     tol = 1e-12 if dtype == torch.float64 else 2e-6
     torch.testing.assert_close(out.double(), ref, rtol=tol, atol=tol)
     torch.testing.assert_close(grad.double(), ref_grad, rtol=tol, atol=tol)
     if dtype == torch.float64:
+        x64 = logits.clone().requires_grad_()
         assert torch.autograd.gradcheck(
             lambda t: native.probs_cross_entropy(t, p, rows, scale, per_row), (x64,)
         )

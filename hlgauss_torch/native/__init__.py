@@ -70,8 +70,11 @@ _F64 = ctypes.c_double
 # pointers, sizes, then the target's kind, row factors and scale (see kernels.c); the last
 # argument of every row kernel is its number of threads
 _FWD_ARGS = [_P, _I64, _I64, _P, _P, _I64, _INT, _P, _F64, _P, _P, _INT]
-_TARGETS_ARGS = [_P, _I64, _I64, _INT, _P, _P, _I64, _F64, _INT, _F64, _F64, _P, _F64, _P]
-_TARGETS_ARGS += [_P, _P, _INT]
+_TARGETS_ARGS = [
+    *(_P, _I64, _I64, _INT, _P, _P, _I64),  # logits, n, K, kind, y, support, window
+    *(_F64, _INT, _F64, _F64),  # c, uniform, lo, inv_width
+    *(_P, _F64, _P, _P, _P, _INT),  # rowf, scale, rows, grad, nans, threads
+]
 _EDGES_ARGS = [_P, _I64, _P, _I64, _I64, _F64, _INT, _F64, _F64, _P, _P, _INT]
 _C51_ARGS = [_P, _I64, _I64, _P, _P, _INT, _P, _P, _P, _INT]
 #: the entry points, ``hlg_<name>_f32`` and ``hlg_<name>_f64``: (return type, argument types)
