@@ -28,6 +28,7 @@ from hlgauss_torch.sb3 import (
     register_minatar_envs,
 )
 from hlgauss_torch.sb3 import dqn as dqn_module
+from hlgauss_torch.sb3.common import clip_grad_norm, with_fused_adam
 
 CATEGORICAL = ["hl_gauss", "two_hot", "c51", "mse_categorical"]
 TINY: dict[str, Any] = dict(learning_starts=40, batch_size=16, buffer_size=1000, train_freq=4)
@@ -256,16 +257,90 @@ def test_many_gradient_steps_log_the_mean_entropy(monkeypatch: pytest.MonkeyPatc
     assert logged == pytest.approx(expected, rel=1.3e-6, abs=1e-5)
 
 
-def test_huber_reproduces_sb3_dqn_exactly() -> None:
-    """The scalar path is SB3's DQN maths: same seed, same parameters after training."""
-    kwargs: dict[str, Any] = dict(TINY, seed=0, policy_kwargs=dict(SMALL_NET), n_steps=2)
-    reference = DQN("MlpPolicy", "CartPole-v1", **kwargs)
+@pytest.mark.parametrize("fused", [True, False], ids=["fused-adam", "sb3-default-adam"])
+def test_huber_reproduces_sb3_dqn_exactly(fused: bool) -> None:
+    """The scalar path is SB3's DQN maths: same seed and optimizer, same parameters.
+
+    ``HLGaussDQN`` defaults to the fused Adam; with ``fused=False`` it is SB3's DQN with
+    SB3's defaults, bit for bit, and by default it is SB3's DQN given the fused Adam.
+    """
+    net = dict(SMALL_NET, optimizer_kwargs=dict(fused=True)) if fused else dict(SMALL_NET)
+    kwargs: dict[str, Any] = dict(TINY, seed=0, n_steps=2)
+    reference = DQN("MlpPolicy", "CartPole-v1", policy_kwargs=net, **kwargs)
     reference.learn(300)
-    model = HLGaussDQN("MlpPolicy", "CartPole-v1", loss="huber", **kwargs)
+    ours_net = dict(SMALL_NET) if fused else dict(SMALL_NET, optimizer_kwargs=dict(fused=False))
+    model = HLGaussDQN("MlpPolicy", "CartPole-v1", loss="huber", policy_kwargs=ours_net, **kwargs)
+    assert model.policy.optimizer.defaults["fused"] is fused
     model.learn(300)
     ours = model.policy.state_dict()
     for name, value in reference.policy.state_dict().items():
         th.testing.assert_close(ours[name], value, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize(
+    ("policy_kwargs", "fused"),
+    [
+        ({}, True),
+        ({"optimizer_kwargs": {"eps": 1e-5}}, True),
+        ({"optimizer_class": th.optim.AdamW}, True),
+        ({"optimizer_kwargs": {"fused": False}}, False),
+        ({"optimizer_kwargs": {"foreach": True}}, False),
+        ({"optimizer_kwargs": {"differentiable": True}}, False),
+        ({"optimizer_class": th.optim.RMSprop}, False),
+    ],
+)
+def test_fused_adam_is_the_default_only_where_it_changes_nothing_else(
+    policy_kwargs: dict[str, Any], fused: bool
+) -> None:
+    given = {"net_arch": [8], **policy_kwargs}
+    kwargs = with_fused_adam(given, th.device("cpu"))
+    assert given == {"net_arch": [8], **policy_kwargs}  # not modified
+    assert kwargs.get("optimizer_class") is policy_kwargs.get("optimizer_class")
+    model = tiny_dqn(loss="hl_gauss", policy_kwargs=dict(given))
+    assert bool(model.policy.optimizer.defaults.get("fused")) is fused
+    user = policy_kwargs.get("optimizer_kwargs", {})
+    assert model.policy.optimizer_kwargs == ({"fused": True, **user} if fused else user)
+    for key, value in user.items():  # the user's own optimizer arguments are kept
+        assert model.policy.optimizer.defaults[key] == value
+
+
+def test_fused_adam_survives_save_and_load(tmp_path: Any) -> None:
+    model = tiny_dqn(loss="hl_gauss")
+    model.learn(60)
+    model.save(tmp_path / "m")
+    loaded = HLGaussDQN.load(tmp_path / "m")
+    assert loaded.policy.optimizer.param_groups[0]["fused"] is True
+    assert loaded.policy_kwargs["optimizer_kwargs"] == {"fused": True}
+    loaded.set_env(model.get_env())
+    loaded.learn(60)  # the restored fused state trains on
+
+
+@pytest.mark.parametrize("dtype", [th.float32, th.float64])
+@pytest.mark.parametrize("scale", [1e-6, 1e-2, 1.0, 1e3])
+def test_clip_grad_norm_is_torch_bit_for_bit(dtype: th.dtype, scale: float) -> None:
+    gen = th.Generator().manual_seed(int(scale * 1e6) % 1000)
+    shapes = [(32, 4), (32,), (32, 32), (32,), (102, 32), (102,), (3,)]
+    ours = [th.nn.Parameter(th.randn(s, dtype=dtype, generator=gen)) for s in shapes]
+    theirs = [th.nn.Parameter(p.detach().clone()) for p in ours]
+    for i, (a, b) in enumerate(zip(ours, theirs)):
+        if i == len(shapes) - 1:
+            continue  # a parameter without a gradient is skipped, as torch skips it
+        g = th.randn(a.shape, dtype=dtype, generator=gen) * scale
+        a.grad, b.grad = g.clone(), g.clone()
+    clip_grad_norm(ours, 10.0)
+    th.nn.utils.clip_grad_norm_(theirs, 10.0)
+    for a, b in zip(ours, theirs):
+        assert (a.grad is None) == (b.grad is None)
+        if a.grad is not None:
+            assert th.equal(a.grad, b.grad)
+    # mixed dtypes take torch's own function, with its result
+    mixed = [th.nn.Parameter(th.ones(3)), th.nn.Parameter(th.ones(2, dtype=th.float64))]
+    for p in mixed:
+        p.grad = th.full_like(p, 100.0)
+    clip_grad_norm(mixed, 1.0)
+    total = th.cat([p.grad.double().reshape(-1) for p in mixed]).norm()
+    assert abs(float(total) - 1.0) < 1e-5
+    clip_grad_norm([th.nn.Parameter(th.ones(2))], 1.0)  # no gradients: nothing to do
 
 
 def test_terminal_targets_are_rewards() -> None:

@@ -14,7 +14,14 @@ from torch.nn import functional as torch_f
 
 from .. import functional as F
 from ..losses import C51Loss, HLGaussLoss, TwoHotLoss
-from .common import DEFAULT_SIGMA_RATIO, check_sigma, maybe_register_minatar, resolve_support
+from .common import (
+    DEFAULT_SIGMA_RATIO,
+    check_sigma,
+    clip_grad_norm,
+    maybe_register_minatar,
+    resolve_support,
+    with_fused_adam,
+)
 from .policies import (
     CategoricalCnnPolicy,
     CategoricalDQNPolicy,
@@ -70,7 +77,9 @@ class HLGaussDQN(DQN):
       paper's §5.1.1 ablation: the same network, trained by regression).
     * ``"mse"`` and ``"huber"``: SB3's scalar Q-network and DQN maths; the support arguments
       are unused except for the ``train/target_out_of_support`` diagnostic. With the same
-      seed, ``loss="huber"`` trains to exactly the parameters SB3's ``DQN`` does.
+      seed and optimizer, ``loss="huber"`` trains to exactly the parameters SB3's ``DQN``
+      does (gradient clipping included: :func:`~hlgauss_torch.sb3.common.clip_grad_norm` is
+      PyTorch's ``clip_grad_norm_`` bit for bit).
 
     All six run through the same :meth:`train`, so comparisons are like for like.
 
@@ -86,6 +95,14 @@ class HLGaussDQN(DQN):
     ``loss``, ``n_updates``, ``target_out_of_support`` (fraction of TD targets outside
     ``[v_min, v_max]``) and, for the categorical losses, ``q_entropy`` (mean entropy in nats
     of the predicted distribution for the taken action).
+
+    Optimizer: SB3's default, Adam, in PyTorch's fused implementation
+    (``policy_kwargs["optimizer_kwargs"]["fused"] = True``, added by
+    :func:`~hlgauss_torch.sb3.common.with_fused_adam` where the PyTorch build supports it and
+    the user chose no implementation). It is the same update as SB3's for-loop Adam up to float
+    rounding and about 3x faster for a small network on CPU, which matters more here because
+    the categorical head has ``K`` times the last layer's parameters. Pass
+    ``policy_kwargs=dict(optimizer_kwargs=dict(fused=False))`` for SB3's exact default.
 
     Every other argument (``learning_rate``, ``buffer_size``, ``learning_starts``,
     ``batch_size``, ``tau``, ``gamma``, ``train_freq``, ``gradient_steps``,
@@ -230,6 +247,7 @@ class HLGaussDQN(DQN):
             self._setup_model()
 
     def _setup_model(self) -> None:
+        self.policy_kwargs = with_fused_adam(self.policy_kwargs, self.device)
         super()._setup_model()
         if not isinstance(self.q_net, CategoricalQNetwork):
             raise TypeError(
@@ -276,6 +294,7 @@ class HLGaussDQN(DQN):
         targets: list[th.Tensor] = []
         predictions: list[th.Tensor] = []
         entropy_sums: list[th.Tensor] = []
+        params = list(self.policy.parameters())
         for _ in range(gradient_steps):
             replay_data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
             # For n-step replay, discounts are gamma ** n (fewer steps at episode ends).
@@ -290,7 +309,7 @@ class HLGaussDQN(DQN):
             )
             self.policy.optimizer.zero_grad()
             loss.backward()
-            th.nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
+            clip_grad_norm(params, self.max_grad_norm)  # torch's clip_grad_norm_, bit for bit
             self.policy.optimizer.step()
             losses.append(loss.detach())
             targets.append(target_q)
