@@ -4,10 +4,12 @@ Environment steps per second of ``model.learn`` for SB3's own ``DQN`` (Huber los
 head) and for ``HLGaussDQN`` with each loss, alternating candidates in shuffled order within
 each round, the same seed for every candidate, one thread. Reported: the median over rounds
 of the per-round ratio to SB3 ``DQN`` (higher is faster), main-thread CPU time beside wall
-time. ``*_fused`` candidates pass ``optimizer_kwargs=dict(fused=True)`` (PyTorch's fused Adam
-kernel; the same update up to float rounding): Adam's per-parameter loops are a large part of a
-small network's update, and the categorical head has more parameters; the fused pair shows
-what that user-level switch buys each side, like for like. CartPole-v1 uses rl-zoo3's
+time. Each candidate runs with its own defaults: SB3's ``DQN`` uses Adam's for-loop
+implementation, ``HLGaussDQN`` PyTorch's fused Adam (the same update up to float rounding;
+Adam's per-parameter loops are a large part of a small network's update, and the categorical
+head has more parameters). Two like-for-like pairs separate that default from the head's cost:
+``sb3_dqn_fused`` (SB3 given ``optimizer_kwargs=dict(fused=True)``) against ``hl_gauss``, and
+``hl_gauss_loop`` (``fused=False``, SB3's Adam) against ``sb3_dqn``. CartPole-v1 uses rl-zoo3's
 hyper-parameters (128 gradient steps every 256 env steps);
 MinAtar Breakout trains every 4 steps with batch 32. Timings on a shared machine are noisy:
 compare ratios from the same run only. Nothing here is a pass/fail test.
@@ -31,7 +33,9 @@ import torch
 from benchmarks._common import environment, quick_mode, write_outputs
 from hlgauss_torch.sb3.hyperparams import cartpole_dqn_kwargs, minatar_dqn_kwargs
 
-CANDIDATES = ("sb3_dqn", "hl_gauss", "two_hot", "c51", "mse", "sb3_dqn_fused", "hl_gauss_fused")
+CANDIDATES = ("sb3_dqn", "hl_gauss", "two_hot", "c51", "mse", "sb3_dqn_fused", "hl_gauss_loop")
+#: (candidate, baseline) pairs that use the same Adam implementation
+LIKE_FOR_LIKE = (("hl_gauss", "sb3_dqn_fused"), ("hl_gauss_loop", "sb3_dqn"))
 ENVS: dict[str, dict[str, Any]] = {
     "CartPole-v1": dict(policy="MlpPolicy", **cartpole_dqn_kwargs()),
     "MinAtar/Breakout-v1": dict(
@@ -51,9 +55,9 @@ def build(candidate: str, env_id: str, seed: int) -> Any:
     cfg = dict(ENVS[env_id])
     policy = cfg.pop("policy")
     policy_kwargs = dict(cfg.pop("policy_kwargs", {}))
-    loss, fused = candidate.removesuffix("_fused"), candidate.endswith("_fused")
-    if fused:
-        policy_kwargs["optimizer_kwargs"] = dict(fused=True)
+    loss = candidate.removesuffix("_fused").removesuffix("_loop")
+    if candidate != loss:  # an explicit Adam implementation, else each library's default
+        policy_kwargs["optimizer_kwargs"] = dict(fused=candidate.endswith("_fused"))
     if loss == "sb3_dqn":
         if env_id.startswith("MinAtar"):  # SB3's NatureCNN cannot take 10x10 boolean images
             policy_kwargs.update(features_extractor_class=MinAtarCNN, net_arch=[])
@@ -75,6 +79,7 @@ def build(candidate: str, env_id: str, seed: int) -> Any:
 def render(payload: dict[str, Any]) -> str:
     """The Markdown report of a run; also adds its ``summary`` (ratios) to ``payload``."""
     rows, rounds, steps = payload["runs"], payload["config"]["rounds"], payload["config"]["steps"]
+    pairs = tuple(f"{c} / {b}" for c, b in LIKE_FOR_LIKE)
     lines = [
         "# DQN training throughput (issue 4)",
         "",
@@ -83,23 +88,23 @@ def render(payload: dict[str, Any]) -> str:
         "Higher is faster.",
         "",
         "| env | SB3 DQN steps/s | "
-        + " | ".join(CANDIDATES[1:])
-        + " | hl_gauss_fused / sb3_dqn_fused |",
-        "|---|---:|" + "---:|" * len(CANDIDATES),
+        + " | ".join(CANDIDATES[1:] + pairs)
+        + " |",
+        "|---|---:|" + "---:|" * (len(CANDIDATES) - 1 + len(pairs)),
     ]
     spread = [
         "",
         "Spread over rounds: lowest - highest per-round wall ratio (the machine is shared; a "
         "wide spread means the medians above are uncertain by about as much).",
         "",
-        "| env | " + " | ".join(CANDIDATES[1:]) + " | hl_gauss_fused / sb3_dqn_fused |",
-        "|---|" + "---:|" * len(CANDIDATES),
+        "| env | " + " | ".join(CANDIDATES[1:] + pairs) + " |",
+        "|---|" + "---:|" * (len(CANDIDATES) - 1 + len(pairs)),
     ]
     summary: dict[str, Any] = {}
     # (candidate, baseline, summary key): every candidate against SB3's defaults, then the
-    # fused pair like for like
+    # pairs that use the same Adam implementation
     comparisons = [(c, "sb3_dqn", c) for c in CANDIDATES[1:]]
-    comparisons.append(("hl_gauss_fused", "sb3_dqn_fused", "hl_gauss_fused_vs_sb3_dqn_fused"))
+    comparisons += [(c, b, f"{c}_vs_{b}") for c, b in LIKE_FOR_LIKE]
     for env_id in payload["config"]["envs"]:
         by_cand: dict[str, dict[int, dict[str, Any]]] = {}
         for r in rows:
@@ -168,7 +173,7 @@ def main(argv: list[str] | None = None) -> None:
                         steps_per_s=steps / wall,
                     )
                 )
-                print(f"{env_id} round {rnd} {cand:9s} {steps / wall:7.0f} steps/s")
+                print(f"{env_id} round {rnd} {cand:13s} {steps / wall:7.0f} steps/s")
     payload = {
         "config": {"rounds": rounds, "steps": steps, "envs": ENVS, "support": SUPPORT},
         "environment": environment(),
