@@ -199,6 +199,10 @@ NATIVE_MIN_LOGITS = 16 * 1024
 #: first pass and takes PyTorch's vectorised ``erf`` over all of them, 4-6 % faster there on
 #: the development VM (and up to 28 % slower below it). Two-Hot always builds its pair in the row.
 NATIVE_ROW_MAX_LOGITS = 1 << 19
+#: :func:`expected_value` without a gradient runs in the native kernel from this many logits:
+#: 0.94x of softmax + matmul at (64 x 2, 51), 0.43-0.65x from (32 x 18, 51), but 1.25x at
+#: (1 x 2, 51), where the call's fixed cost is the whole time (development VM, 1 thread).
+NATIVE_EXPECTED_MIN_LOGITS = 1 << 12
 _SCATTER_CHUNK_FRACTION = 16  # the backward's int64 window index stays <= 1/8 of the logits
 
 
@@ -926,7 +930,11 @@ def probs_to_value(probs: Tensor, centers: Tensor) -> Tensor:
 def expected_value(logits: Tensor, centers: Tensor) -> Tensor:
     """Expected value of ``softmax(logits)`` over ``centers``: ``(*batch, K) -> (*batch)``.
 
-    Computed in at least float32, differentiable with respect to the logits.
+    Computed in at least float32, differentiable with respect to the logits. Where no
+    gradient is needed (``torch.no_grad()``, or logits and centres that do not require one),
+    CPU float32/float64 inputs take the native kernel: one pass, no ``(*batch, K)``
+    probabilities (a categorical DQN's TD targets, PPO's value readout), from
+    :data:`NATIVE_EXPECTED_MIN_LOGITS` logits.
 
     Examples:
         >>> import torch
@@ -935,7 +943,18 @@ def expected_value(logits: Tensor, centers: Tensor) -> Tensor:
     """
     _check_bins(logits, centers.numel())
     dtype = _compute_dtype(logits.dtype)
-    with _no_autocast(logits.device.type):
+    device_type = logits.device.type
+    if (
+        logits.numel() >= NATIVE_EXPECTED_MIN_LOGITS
+        and _native.usable_for(device_type, dtype)
+        and centers.device.type == "cpu"
+        and not (torch.is_grad_enabled() and (logits.requires_grad or centers.requires_grad))
+    ):
+        flat = logits.reshape(-1, logits.shape[-1])
+        if flat.dtype != dtype:
+            flat = flat.to(dtype)
+        return _native.expected_value(flat, centers).view(logits.shape[:-1])
+    with _no_autocast(device_type):
         probs = torch.softmax(logits.to(dtype), dim=-1)
         return torch.matmul(probs, centers.to(dtype))
 

@@ -650,6 +650,13 @@ def test_every_built_variant_matches_the_reference() -> None:
             target_rows, target_grad = _ce_rows_ref(logits, p)
             torch.testing.assert_close(rows.double(), target_rows, rtol=2e-6, atol=1e-5)
             torch.testing.assert_close(grad.double(), target_grad, rtol=0, atol=3e-7)
+        expected = lib.hlg_expected_value_f32  # the readout, row lengths with and without tails
+        expected.restype, expected.argtypes = None, native._EXPECTED_ARGS
+        for num_bins in (3, 16, 51, 101):
+            x, c = logits[:, :num_bins].contiguous(), atoms[:num_bins].contiguous()
+            out = torch.empty(70)
+            expected(x.data_ptr(), 70, num_bins, c.data_ptr(), out.data_ptr(), 1)
+            torch.testing.assert_close(out.double(), _expected_ref(x, c), rtol=0, atol=1e-6)
 
 
 def _peak_bytes(step: Any) -> int:
@@ -775,3 +782,93 @@ def test_row_target_gradcheck(kind: str, per_row: bool) -> None:
         return out
 
     assert torch.autograd.gradcheck(f, (x,))
+
+
+def _expected_ref(logits: Tensor, centers: Tensor) -> Tensor:
+    return torch.softmax(logits.double(), -1) @ centers.double()
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    n=st.integers(0, 40),
+    num_bins=st.integers(2, 140),
+    scale=st.sampled_from([0.1, 3.0, 30.0]),
+    dtype=st.sampled_from([torch.float32, torch.float64]),
+    seed=st.integers(0, 2**16),
+)
+def test_expected_value_kernel_matches_float64(
+    n: int, num_bins: int, scale: float, dtype: torch.dtype, seed: int
+) -> None:
+    # every row length: shorter than a vector, whole vectors, and a partial last vector
+    g = torch.Generator().manual_seed(seed)
+    logits = (scale * torch.randn(n, num_bins, generator=g)).to(dtype)
+    centers = torch.linspace(-50.0, 150.0, num_bins, dtype=dtype)
+    got = native.expected_value(logits, centers)
+    assert got.shape == (n,) and got.dtype == dtype
+    tol = 1e-12 if dtype == torch.float64 else 2e-6
+    torch.testing.assert_close(got.double(), _expected_ref(logits, centers), rtol=0, atol=tol * 150)
+
+
+def test_expected_value_extreme_logits_behave_like_softmax() -> None:
+    inf, nan = float("inf"), float("nan")
+    rows = [
+        [0.0, inf, 1.0],  # inf - inf: NaN, as softmax
+        [nan, 0.0, 0.0],
+        [-inf, 0.0, 0.0],  # weight 0
+        [-inf, -inf, -inf],  # NaN, as softmax
+        [1e30, -1e30, 0.0],
+        [88.0, 87.0, -200.0],
+    ]
+    for num_bins in (3, 17):  # scalar rows and vector rows
+        logits = torch.tensor(rows).repeat(1, (num_bins + 2) // 3)[:, :num_bins].contiguous()
+        centers = torch.linspace(1.0, 3.0, num_bins)
+        got, ref = native.expected_value(logits, centers), _expected_ref(logits, centers)
+        assert torch.equal(got.isnan(), ref.isnan())
+        torch.testing.assert_close(got[~got.isnan()].double(), ref[~ref.isnan()], atol=1e-6, rtol=0)
+
+
+def test_expected_value_dispatch_and_gradients(monkeypatch: pytest.MonkeyPatch) -> None:
+    calls = {"n": 0}
+    original = native.expected_value
+
+    def spy(logits: Tensor, centers: Tensor) -> Tensor:
+        calls["n"] += 1
+        return original(logits, centers)
+
+    monkeypatch.setattr(native, "expected_value", spy)
+    centers = torch.linspace(0.0, 100.0, 51)
+    big = torch.randn(64, 2, 51)  # from NATIVE_EXPECTED_MIN_LOGITS
+    assert big.numel() >= F.NATIVE_EXPECTED_MIN_LOGITS
+    got = F.expected_value(big, centers)
+    assert calls["n"] == 1 and got.shape == (64, 2)
+    torch.testing.assert_close(got.double(), _expected_ref(big, centers), rtol=0, atol=2e-4)
+    F.expected_value(big.to(torch.bfloat16), centers)  # computed in float32, natively
+    assert calls["n"] == 2
+    F.expected_value(torch.randn(1, 2, 51), centers)  # small: softmax and matmul
+    assert calls["n"] == 2
+    leaf = big.clone().requires_grad_()
+    value = F.expected_value(leaf, centers)  # a gradient is needed: the autograd path
+    assert calls["n"] == 2 and value.requires_grad
+    (grad,) = torch.autograd.grad(value.sum(), leaf)
+    x64 = big.double().requires_grad_()
+    (ref_grad,) = torch.autograd.grad(_expected_ref(x64, centers).sum(), x64)
+    torch.testing.assert_close(grad.double(), ref_grad, rtol=1e-5, atol=1e-6)
+    with torch.no_grad():
+        F.expected_value(leaf, centers)
+    assert calls["n"] == 3
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_expected_value_threads_give_the_same_result(dtype: torch.dtype) -> None:
+    logits = torch.randn(3000, 101, dtype=dtype)
+    centers = torch.linspace(-10.0, 10.0, 101, dtype=dtype)
+    previous = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = native.expected_value(logits, centers)
+        torch.set_num_threads(3)
+        assert native._threads(logits.numel()) > 1 or native.info()["threads"] != "openmp"
+        three = native.expected_value(logits, centers)
+    finally:
+        torch.set_num_threads(previous)
+    assert torch.equal(one, three)

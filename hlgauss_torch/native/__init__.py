@@ -51,7 +51,7 @@ from torch import Tensor
 
 __all__ = ["available", "info", "set_enabled"]
 
-_ABI_VERSION = 14
+_ABI_VERSION = 15
 _DIR = Path(__file__).resolve().parent
 #: Logits (rows x bins) per thread when the kernels share torch's OpenMP team: like ATen's
 #: own grain size, at least this many per thread and at most ``torch.get_num_threads()``
@@ -77,12 +77,14 @@ _TARGETS_ARGS = [
 ]
 _EDGES_ARGS = [_P, _I64, _P, _I64, _I64, _F64, _INT, _F64, _F64, _P, _P, _INT]
 _C51_ARGS = [_P, _I64, _I64, _P, _P, _INT, _P, _P, _P, _INT]
+_EXPECTED_ARGS = [_P, _I64, _I64, _P, _P, _INT]  # logits, n, K, centres, out, threads
 #: the entry points, ``hlg_<name>_f32`` and ``hlg_<name>_f64``: (return type, argument types)
 _SIGNATURES: dict[str, tuple[Any, list[Any]]] = {
     "ce_forward": (_F64, _FWD_ARGS),
     "ce_targets": (_F64, _TARGETS_ARGS),
     "gauss_edges": (_I64, _EDGES_ARGS),
     "c51_project": (None, _C51_ARGS),
+    "expected_value": (None, _EXPECTED_ARGS),
 }
 _TARGET_WEIGHTS, _TARGET_ERF, _TARGET_GAUSS, _TARGET_TWO_HOT, _TARGET_PROBS = 0, 1, 2, 3, 4
 #: The most bins per row of a target built inside the cross-entropy (``HLG_MAX_WINDOW``).
@@ -666,5 +668,23 @@ def categorical_projection(
         z.data_ptr(),
         out.data_ptr(),
         _threads(out.numel(), _TARGET_GRAIN["c51_project"]),
+    )
+    return out
+
+
+def expected_value(logits: Tensor, centers: Tensor) -> Tensor:
+    """``sum_j softmax(l_n)_j c_j`` for each row of ``(N, K)`` compute-dtype logits, in C.
+
+    No autograd (the caller checks that no gradient is needed): one pass over the logits
+    after their max, nothing stored but the ``(N,)`` result. See
+    ``functional.expected_value``.
+    """
+    logits = logits.contiguous()
+    dtype = logits.dtype
+    c = _dense(centers, dtype)
+    n, num_bins = logits.shape
+    out = torch.empty(n, dtype=dtype)
+    _KERNELS[dtype]["expected_value"](
+        logits.data_ptr(), n, num_bins, c.data_ptr(), out.data_ptr(), _threads(logits.numel())
     )
     return out

@@ -712,8 +712,78 @@ HLG_ROW_KERNELS(double, f64)
 HLG_C51(float, f32)
 HLG_C51(double, f64)
 
+/* ------------------------------------------------------------------------------------------ */
+/* expected value: out[n] = sum_j softmax(l_n)_j c_j, the categorical head's scalar readout     */
+/* ------------------------------------------------------------------------------------------ */
+
+/* One pass after the max: the exponentials are summed twice, plain and weighted by the
+ * centres, and never stored. NaN logits (and an inf max, through inf - inf) give NaN as
+ * torch.softmax does; -inf logits get weight 0. */
+HLG_INLINE float ev_row_f32(const float *l, int64_t K, const float *c) {
+    if (K < W) {
+        float m = l[0], s = 0, d = 0;
+        for (int64_t j = 1; j < K; ++j) m = l[j] > m ? l[j] : m;
+        for (int64_t j = 0; j < K; ++j) {
+            const float e = expf(l[j] - m);
+            s += e;
+            d += e * c[j];
+        }
+        return d / s;
+    }
+    const int64_t full = K / W * W, r = K - full;
+    vf m = vload(l);
+    for (int64_t j = W; j < full; j += W) m = vmax(m, vload(l + j));
+    if (r) m = vmax(m, vload(l + K - W));
+    const vf M = vsplat(hmax(m));
+    vf s = vsplat(0.0f), d = vsplat(0.0f);
+    for (int64_t j = 0; j < full; j += W) {
+        const vf e = vexp(vload(l + j) - M);
+        s += e;
+        d += e * vload(c + j);
+    }
+    if (r) { /* the last vector overlaps the loop's: only its last r lanes are new */
+        const vf e = vsel(tail_mask(r), vexp(vload(l + K - W) - M), vsplat(0.0f));
+        s += e;
+        d += e * vload(c + K - W);
+    }
+    return hsum(d) / hsum(s);
+}
+HLG_INLINE double ev_row_f64(const double *l, int64_t K, const double *c) {
+    double m = l[0], s = 0, d = 0;
+    for (int64_t j = 1; j < K; ++j) m = l[j] > m ? l[j] : m;
+    for (int64_t j = 0; j < K; ++j) {
+        const double e = exp(l[j] - m);
+        s += e;
+        d += e * c[j];
+    }
+    return d / s;
+}
+
+#define HLG_EXPECTED(T, SUF)                                                                   \
+    typedef struct {                                                                           \
+        const T *logits;                                                                       \
+        int64_t K;                                                                             \
+        const T *c;                                                                            \
+        T *out;                                                                                \
+    } ev_args_##SUF;                                                                           \
+                                                                                               \
+    static double ev_part_##SUF(const void *p, int64_t r0, int64_t r1) {                       \
+        const ev_args_##SUF *a = (const ev_args_##SUF *)p;                                     \
+        for (int64_t n = r0; n < r1; ++n) a->out[n] = ev_row_##SUF(a->logits + n * a->K, a->K, a->c); \
+        return 0.0;                                                                            \
+    }                                                                                          \
+                                                                                               \
+    /* out[n] = sum_j softmax(logits[n])_j c[j] for n rows of K logits */                      \
+    HLG_API void hlg_expected_value_##SUF(const T *logits, int64_t n, int64_t K, const T *c,   \
+                                          T *out, int nthreads) {                              \
+        const ev_args_##SUF a = {logits, K, c, out};                                           \
+        hlg_for_rows(ev_part_##SUF, &a, n, nthreads);                                          \
+    }
+HLG_EXPECTED(float, f32)
+HLG_EXPECTED(double, f64)
+
 /* ABI version: bump when a signature changes; the loader refuses a mismatch. */
-HLG_API int hlg_abi_version(void) { return 14; }
+HLG_API int hlg_abi_version(void) { return 15; }
 
 /* Vector width this build was compiled for (4, 8 or 16 float lanes). */
 HLG_API int hlg_lanes(void) { return W; }

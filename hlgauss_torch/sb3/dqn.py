@@ -383,8 +383,11 @@ class HLGaussDQN(DQN):
         with th.no_grad():
             if categorical:
                 next_logits = self.q_net_target.forward_logits(next_observations)  # (B, A, K)
-                next_probs = th.softmax(next_logits.float(), dim=-1)
-                next_q = next_probs @ self.q_net_target.centers  # (B, A)
+                if self.loss == "c51":  # the greedy action's distribution is the target's
+                    next_probs = th.softmax(next_logits.float(), dim=-1)
+                    next_q = next_probs @ self.q_net_target.centers  # (B, A)
+                else:  # one pass on CPU, no (B, A, K) probabilities
+                    next_q = self.q_net_target.q_values_from_logits(next_logits)
             else:
                 next_q = self.q_net_target(next_observations)
             if self.double_q:
