@@ -171,6 +171,10 @@ def with_fused_adam(policy_kwargs: dict[str, Any], device: th.device) -> dict[st
     runs fused steps both on the CPU (where SB3 builds the policy) and on ``device``; otherwise
     ``policy_kwargs`` is returned unchanged. A copy is returned; the input is not modified.
 
+    Meant for policies whose own default ``optimizer_kwargs`` is empty (SB3's ``DQNPolicy``).
+    SB3's ``ActorCriticPolicy`` sets ``eps=1e-5`` only when ``optimizer_kwargs`` is ``None``,
+    so giving it ``{"fused": True}`` would also drop that ``eps``.
+
     Examples:
         >>> import torch
         >>> with_fused_adam({"net_arch": [64]}, torch.device("cpu"))["optimizer_kwargs"]

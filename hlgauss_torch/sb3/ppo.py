@@ -14,7 +14,13 @@ from stable_baselines3.ppo import PPO
 
 from .. import functional as F
 from ..losses import HLGaussLoss
-from .common import DEFAULT_SIGMA_RATIO, check_sigma, maybe_register_minatar, resolve_support
+from .common import (
+    DEFAULT_SIGMA_RATIO,
+    check_sigma,
+    clip_grad_norm,
+    maybe_register_minatar,
+    resolve_support,
+)
 from .policies import (
     CategoricalActorCriticCnnPolicy,
     CategoricalActorCriticPolicy,
@@ -289,7 +295,7 @@ class HLGaussPPO(PPO):
 
                 self.policy.optimizer.zero_grad()
                 loss.backward()
-                th.nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
+                clip_grad_norm(self.policy.parameters(), self.max_grad_norm)  # torch's, bit for bit
                 self.policy.optimizer.step()
 
             self._n_updates += 1
