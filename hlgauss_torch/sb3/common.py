@@ -125,6 +125,15 @@ def clip_grad_norm(parameters: Iterable[th.Tensor], max_norm: float) -> None:
     Args:
         parameters: The parameters whose ``.grad`` to clip; those without one are skipped.
         max_norm: The largest total 2-norm kept (> 0).
+
+    Examples:
+        >>> import torch
+        >>> from hlgauss_torch.sb3 import clip_grad_norm
+        >>> p = torch.nn.Parameter(torch.zeros(2))
+        >>> p.grad = torch.tensor([3.0, 4.0])  # norm 5
+        >>> clip_grad_norm([p], 1.0)
+        >>> p.grad
+        tensor([0.6000, 0.8000])
     """
     params = list(parameters)
     grads = [p.grad for p in params if p.grad is not None]
@@ -177,6 +186,7 @@ def with_fused_adam(policy_kwargs: dict[str, Any], device: th.device) -> dict[st
 
     Examples:
         >>> import torch
+        >>> from hlgauss_torch.sb3 import with_fused_adam
         >>> with_fused_adam({"net_arch": [64]}, torch.device("cpu"))["optimizer_kwargs"]
         {'fused': True}
         >>> with_fused_adam({"optimizer_kwargs": {"fused": False}}, torch.device("cpu"))

@@ -78,7 +78,7 @@ class HLGaussDQN(DQN):
     * ``"mse"`` and ``"huber"``: SB3's scalar Q-network and DQN maths; the support arguments
       are unused except for the ``train/target_out_of_support`` diagnostic. With the same
       seed and optimizer, ``loss="huber"`` trains to exactly the parameters SB3's ``DQN``
-      does (gradient clipping included: :func:`~hlgauss_torch.sb3.common.clip_grad_norm` is
+      does (gradient clipping included: :func:`~hlgauss_torch.sb3.clip_grad_norm` is
       PyTorch's ``clip_grad_norm_`` bit for bit).
 
     All six run through the same :meth:`train`, so comparisons are like for like.
@@ -98,7 +98,7 @@ class HLGaussDQN(DQN):
 
     Optimizer: SB3's default, Adam, in PyTorch's fused implementation
     (``policy_kwargs["optimizer_kwargs"]["fused"] = True``, added by
-    :func:`~hlgauss_torch.sb3.common.with_fused_adam` where the PyTorch build supports it and
+    :func:`~hlgauss_torch.sb3.with_fused_adam` where the PyTorch build supports it and
     the user chose no implementation). It is the same update as SB3's for-loop Adam up to float
     rounding and about 3x faster for a small network on CPU, which matters more here because
     the categorical head has ``K`` times the last layer's parameters. Pass
