@@ -304,6 +304,17 @@ def test_fused_adam_is_the_default_only_where_it_changes_nothing_else(
         assert model.policy.optimizer.defaults[key] == value
 
 
+def test_no_fused_adam_where_the_build_cannot_run_it(monkeypatch: pytest.MonkeyPatch) -> None:
+    from hlgauss_torch.sb3 import common
+
+    assert common._fused_adam_supported("cpu")  # this PyTorch (2.4+) runs it on the CPU
+    monkeypatch.setattr(common, "_fused_adam_supported", lambda device_type: False)
+    assert with_fused_adam({"net_arch": [8]}, th.device("cpu")) == {"net_arch": [8]}
+    model = tiny_dqn(loss="hl_gauss")
+    assert not model.policy.optimizer.defaults["fused"]
+    assert "optimizer_kwargs" not in model.policy_kwargs
+
+
 def test_fused_adam_survives_save_and_load(tmp_path: Any) -> None:
     model = tiny_dqn(loss="hl_gauss")
     model.learn(60)
