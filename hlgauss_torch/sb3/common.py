@@ -116,9 +116,9 @@ def clip_grad_norm(parameters: Iterable[th.Tensor], max_norm: float) -> None:
     The gradients are scaled in place by ``min(max_norm / (||g||_2 + 1e-6), 1)``, with the
     2-norm taken over all of them, with the very operations PyTorch's function runs for
     gradients that share one CPU or CUDA device and one dtype (per-tensor norms by
-    ``_foreach_norm``, their norm, ``_foreach_mul_``). PyTorch's function spends most of a
-    small network's clipping time in Python (grouping the tensors by device and dtype, two
-    ``no_grad`` blocks): about 0.1 ms of a 2.5 ms CartPole DQN step on CPU. Other cases (mixed
+    ``_foreach_norm``, their norm, ``_foreach_mul_``). PyTorch's function adds Python around
+    them (grouping the tensors by device and dtype, two ``no_grad`` blocks): about 0.05 ms of
+    a 2.5 ms CartPole DQN step on CPU, a third of its clipping time. Other cases (mixed
     devices or dtypes, other devices, tensor subclasses) call PyTorch's function. No host
     sync.
 
