@@ -87,9 +87,7 @@ def render(payload: dict[str, Any]) -> str:
         "median of per-round ratios to SB3 `DQN` (wall; CPU time in parentheses). "
         "Higher is faster.",
         "",
-        "| env | SB3 DQN steps/s | "
-        + " | ".join(CANDIDATES[1:] + pairs)
-        + " |",
+        "| env | SB3 DQN steps/s | " + " | ".join(CANDIDATES[1:] + pairs) + " |",
         "|---|---:|" + "---:|" * (len(CANDIDATES) - 1 + len(pairs)),
     ]
     spread = [
