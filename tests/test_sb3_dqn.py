@@ -25,10 +25,11 @@ from hlgauss_torch.sb3 import (
     HLGaussDQN,
     MinAtarCNN,
     cartpole_dqn_kwargs,
+    clip_grad_norm,
     register_minatar_envs,
+    with_fused_adam,
 )
 from hlgauss_torch.sb3 import dqn as dqn_module
-from hlgauss_torch.sb3.common import clip_grad_norm, with_fused_adam
 
 CATEGORICAL = ["hl_gauss", "two_hot", "c51", "mse_categorical"]
 TINY: dict[str, Any] = dict(learning_starts=40, batch_size=16, buffer_size=1000, train_freq=4)
@@ -329,7 +330,7 @@ def test_fused_adam_survives_save_and_load(tmp_path: Any) -> None:
 @pytest.mark.parametrize("dtype", [th.float32, th.float64])
 @pytest.mark.parametrize("scale", [1e-6, 1e-2, 1.0, 1e3])
 def test_clip_grad_norm_is_torch_bit_for_bit(dtype: th.dtype, scale: float) -> None:
-    gen = th.Generator().manual_seed(int(scale * 1e6) % 1000)
+    gen = th.Generator().manual_seed(0)
     shapes = [(32, 4), (32,), (32, 32), (32,), (102, 32), (102,), (3,)]
     ours = [th.nn.Parameter(th.randn(s, dtype=dtype, generator=gen)) for s in shapes]
     theirs = [th.nn.Parameter(p.detach().clone()) for p in ours]
