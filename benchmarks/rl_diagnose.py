@@ -55,6 +55,9 @@ VARIANTS: dict[str, tuple[str, str, dict[str, Any]]] = {
     "hl_gauss_lr1e-3": ("hl_gauss", "learning rate", {"learning_rate": 1e-3}),
     "mse_lr1e-3": ("mse", "learning rate", {"learning_rate": 1e-3}),
     "mse_categorical_lr1e-3": ("mse_categorical", "learning rate", {"learning_rate": 1e-3}),
+    # HL-Gauss gained more from 1e-3 than MSE did: does a still larger step close the gap?
+    "hl_gauss_lr3e-3": ("hl_gauss", "learning rate", {"learning_rate": 3e-3}),
+    "mse_lr3e-3": ("mse", "learning rate", {"learning_rate": 3e-3}),
     "hl_gauss_sigma4": ("hl_gauss", "sigma / bin width", {"sigma_ratio": 4.0}),
     "hl_gauss_sigma2": ("hl_gauss", "sigma / bin width", {"sigma_ratio": 2.0}),
     "hl_gauss_eps3.125e-4": ("hl_gauss", "Adam eps", {"adam_eps": 3.125e-4}),
@@ -99,7 +102,7 @@ def config(
     if eps is not None:
         pk["optimizer_kwargs"] = dict(pk.get("optimizer_kwargs") or {}, eps=eps)
     width = over.pop("cnn_width", None)
-    if width is not None:
+    if width not in (None, 1):  # width 1 is MinAtarCNN's default: the same network
         pk["features_extractor_kwargs"] = dict(n_channels=16 * width, features_dim=128 * width)
     if pk:
         cfg["policy_kwargs"] = pk
@@ -113,9 +116,13 @@ def config(
 
 
 class NoisyReward(gym.RewardWrapper):
-    """Adds ``Uniform(0, scale)`` noise to every reward the agent sees (paper §5.2.1).
+    """Adds ``Uniform(-scale / 2, scale / 2)`` noise to every reward the agent sees.
 
-    Wrap outside ``Monitor``, so the logged episode returns stay the environment's own.
+    The paper's ``Uniform(0, eta)`` (§5.2.1) less its mean ``eta / 2``: the same spread, without
+    shifting every discounted return by ``eta / (2 (1 - gamma))`` (50 at ``eta = 1``), which
+    would push the returns out of a fixed support (``[-10, 10]`` on MinAtar) and reward
+    survival for its own sake, two effects other than noise. Wrap outside ``Monitor``, so the
+    logged episode returns stay the environment's own.
     """
 
     def __init__(self, env: gym.Env, scale: float, seed: int) -> None:
@@ -124,7 +131,7 @@ class NoisyReward(gym.RewardWrapper):
         self.rng = np.random.default_rng(seed)
 
     def reward(self, reward: float) -> float:
-        return float(reward) + float(self.rng.uniform(0.0, self.scale))
+        return float(reward) + float(self.rng.uniform(-self.scale / 2, self.scale / 2))
 
 
 def window_curve(
@@ -422,6 +429,47 @@ def plot(
     plt.close(fig)
 
 
+def _identity(
+    game: str, seed: int, steps: int, loss: str, hyper: dict[str, str]
+) -> tuple[Any, ...]:
+    """What makes two runs the same run: everything but the variant's name and factor."""
+    import ast
+
+    over = ast.literal_eval(hyper.get("overrides", "{}"))
+    settings = tuple(sorted((k, v) for k, v in hyper.items() if k != "overrides"))
+    return game, seed, steps, loss, settings, float(over.get("reward_noise") or 0.0)
+
+
+def _reuse_runs(
+    store: RawStore, todo: list[tuple[Any, ...]], sources: tuple[str, ...], quick: bool
+) -> list[tuple[Any, ...]]:
+    """Copies into ``store`` the jobs of ``todo`` that a sweep in ``sources`` already ran.
+
+    Returns the jobs still to train.
+    """
+    if not sources or not todo:
+        return todo
+    found = {}
+    for src in sources:
+        for r in RawStore(src, quick).load_all():
+            key = _identity(r["game"], r["seed"], r["steps"], r["loss"], r["hyperparameters"])
+            found.setdefault(key, (src, r))
+    left = []
+    for job in todo:
+        game, variant, seed, _, budget, spec = job
+        loss, cfg, steps = config(variant, quick, game, spec)
+        hyper = {k: str(v) for k, v in cfg.items()} | {"overrides": str(spec[2])}
+        hit = found.get(_identity(game, seed, budget or steps, loss, hyper))
+        if hit is None:
+            left.append(job)
+            continue
+        src, r = hit
+        copy = dict(r, variant=variant, factor=spec[1], hyperparameters=hyper)
+        copy["reused_from"] = f"{src}: {r['variant']} seed {r['seed']}"
+        store.save(f"{game.replace('/', '_')}__{variant}__{seed}", copy)
+    return left
+
+
 def sweep(
     name: str,
     variants: dict[str, Spec],
@@ -434,11 +482,15 @@ def sweep(
     quick_variants: tuple[str, ...] | None = None,
     steps: int | None = None,
     doc: str = __doc__,
+    reuse: tuple[str, ...] = (),
 ) -> None:
     """Command line of a one-factor sweep: runs the missing (game, variant, seed), then reports.
 
     Each finished run is saved under ``results/<name>/raw`` and skipped next time; the
-    results go to ``results/<name>.{json,md,png}`` (``<name>_quick`` in quick mode).
+    results go to ``results/<name>.{json,md,png}`` (``<name>_quick`` in quick mode). A missing
+    run that one of the sweeps named in ``reuse`` already made with exactly the same game, seed,
+    step budget, loss and settings is copied from there (its record says ``reused_from``)
+    instead of being trained again.
     """
     ap = argparse.ArgumentParser(description=doc.split("\n")[0])
     ap.add_argument("--quick", action="store_true")
@@ -469,6 +521,7 @@ def sweep(
         return r is not None and recorded in (None, str(variants[r["variant"]][2]))
 
     todo = [] if args.no_train else [j for j in jobs if not current(saved.get(j[:3]))]
+    todo = _reuse_runs(store, todo, reuse, quick)
     start = time.perf_counter()
     run_pool(store, run_one, todo, args.workers, f"{name} runs")
     records = [

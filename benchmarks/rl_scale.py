@@ -2,7 +2,8 @@
 
 MinAtar's CNN (one 3x3 convolution of 16 channels, a 128-unit layer) at 1x and 4x width (64
 channels, 512 units: about 16x the parameters), HL-Gauss and MSE with ``minatar_dqn_kwargs()``
-on SpaceInvaders and Breakout, 3 seeds, 50k steps. Reported: the 4x network's area against the
+on SpaceInvaders and Breakout, 3 seeds, 50k steps; the 1x runs are ``rl_diagnose.py``'s
+defaults (the same runs, copied). Reported: the 4x network's area against the
 same loss's 1x, per game and averaged, with 95 % stratified bootstrap CIs, and each loss
 against MSE at the same width.
 
@@ -36,6 +37,7 @@ def main(argv: list[str] | None = None) -> None:
         argv,
         quick_variants=("hl_gauss_w1", "hl_gauss_w4"),
         doc=__doc__,
+        reuse=("rl_diagnose",),
     )
 
 

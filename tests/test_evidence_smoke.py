@@ -80,7 +80,41 @@ def test_noisy_reward_leaves_the_logged_returns_clean() -> None:
         done = term or trunc
     logged = env.get_wrapper_attr("get_episode_rewards")()
     assert logged == [float(len(seen))]  # CartPole pays exactly 1 a step
-    assert all(1.0 <= r < 2.0 for r in seen) and len(set(seen)) == len(seen)
+    # zero-mean noise of spread 1 around CartPole's reward of 1
+    assert all(0.5 <= r < 1.5 for r in seen) and len(set(seen)) == len(seen)
+
+
+def test_sweeps_copy_identical_runs_instead_of_training_them_again(tmp_path, monkeypatch) -> None:
+    pytest.importorskip("stable_baselines3")
+    from benchmarks import _common, rl_diagnose
+    from benchmarks.rl_noise import VARIANTS as NOISE_VARIANTS
+
+    monkeypatch.setattr(_common, "RESULTS", tmp_path)
+    game = "MinAtar/Breakout-v1"
+    loss, cfg, steps = rl_diagnose.config("hl_gauss", True, game)
+    hyper = {k: str(v) for k, v in cfg.items()} | {"overrides": "{}"}
+    source = _common.RawStore("rl_diagnose", True)
+    source.save(
+        "run",
+        dict(
+            game=game,
+            variant="hl_gauss",
+            loss=loss,
+            seed=0,
+            steps=steps,
+            hyperparameters=hyper,
+            area=1.0,
+        ),
+    )
+    store = _common.RawStore("rl_noise", True)
+    same = (game, "hl_gauss_noise0", 0, True, None, NOISE_VARIANTS["hl_gauss_noise0"])
+    noisy = (game, "hl_gauss_noise1", 0, True, None, NOISE_VARIANTS["hl_gauss_noise1"])
+    other_seed = (game, "hl_gauss_noise0", 1, True, None, NOISE_VARIANTS["hl_gauss_noise0"])
+    left = rl_diagnose._reuse_runs(store, [same, noisy, other_seed], ("rl_diagnose",), True)
+    assert left == [noisy, other_seed]
+    (copied,) = store.load_all()
+    assert copied["variant"] == "hl_gauss_noise0" and copied["area"] == 1.0
+    assert copied["reused_from"] == "rl_diagnose: hl_gauss seed 0"
 
 
 def test_long_run_trains_each_loss_with_its_shipped_recipe() -> None:
