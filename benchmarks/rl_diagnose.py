@@ -52,6 +52,10 @@ VARIANTS: dict[str, tuple[str, str, dict[str, Any]]] = {
     "hl_gauss": ("hl_gauss", "default", {}),
     "mse_categorical": ("mse_categorical", "representation vs loss", {}),
     "c51": ("c51", "default", {}),
+    # the long run's speed-up, checked to be the same algorithm: 4 environments stepped
+    # together with train_freq 1 (one update per 4 transitions, as with 1 env and train_freq 4)
+    "hl_gauss_vec4": ("hl_gauss", "vectorised envs", {"n_envs": 4}),
+    "mse_vec4": ("mse", "vectorised envs", {"n_envs": 4}),
     "hl_gauss_lr1e-3": ("hl_gauss", "learning rate", {"learning_rate": 1e-3}),
     "mse_lr1e-3": ("mse", "learning rate", {"learning_rate": 1e-3}),
     "mse_categorical_lr1e-3": ("mse_categorical", "learning rate", {"learning_rate": 1e-3}),
@@ -83,7 +87,9 @@ def config(
     ``spec`` is ``(loss, factor, overrides)`` (default ``VARIANTS[variant]``). Overrides go to
     ``HLGaussDQN`` as they are, except: ``support="padded"`` (widen the support with
     ``padded_range``), ``adam_eps`` (Adam's eps), ``cnn_width`` (MinAtarCNN's channels and
-    features times this factor) and ``reward_noise`` (handled by :func:`run_one`).
+    features times this factor), ``n_envs`` (that many environments stepped together, with
+    ``train_freq`` divided by it so that the updates per transition stay the same) and
+    ``reward_noise`` (handled by :func:`run_one`).
     """
     from hlgauss_torch import padded_range
     from hlgauss_torch.sb3.hyperparams import cartpole_dqn_kwargs, minatar_dqn_kwargs
@@ -106,6 +112,14 @@ def config(
         pk["features_extractor_kwargs"] = dict(n_channels=16 * width, features_dim=128 * width)
     if pk:
         cfg["policy_kwargs"] = pk
+    n_envs = over.pop("n_envs", 1)
+    if n_envs > 1:
+        # n_envs transitions a vectorised step: the same updates per transition and the same
+        # target sync in transitions (SB3 divides its interval by n_envs itself)
+        if cfg["train_freq"] % n_envs:
+            raise ValueError(f"n_envs={n_envs} must divide train_freq={cfg['train_freq']}")
+        cfg["train_freq"] //= n_envs
+        cfg["n_envs"] = n_envs
     cfg.update(over)
     steps = QUICK_STEPS if quick else FULL_STEPS
     if quick:
@@ -216,6 +230,7 @@ def run_one(job: tuple[Any, ...]) -> tuple[str, dict[str, Any]]:
     import torch
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import DummyVecEnv
 
     from benchmarks.rl_compare import make_env
     from hlgauss_torch.sb3 import HLGaussDQN
@@ -227,22 +242,38 @@ def run_one(job: tuple[Any, ...]) -> tuple[str, dict[str, Any]]:
     diag: list[dict[str, float]] = []
     every = DIAG_EVERY if not quick else 250
 
+    n_envs = cfg.pop("n_envs", 1)
+    episodes: list[tuple[float, int]] = []
+
     class Diagnose(BaseCallback):
+        def _init_callback(self) -> None:
+            self.next_diag = every
+
         def _on_step(self) -> bool:
             t = self.num_timesteps
-            if t % every == 0 and t > self.model.learning_starts:
-                diag.append({"step": t, **_diagnostics(self.model)})
+            if t >= self.next_diag:
+                self.next_diag += every
+                if t > self.model.learning_starts:
+                    diag.append({"step": t, **_diagnostics(self.model)})
+            for info in self.locals["infos"]:
+                if "episode" in info:  # Monitor's record of an episode that just ended
+                    episodes.append((float(info["episode"]["r"]), t))
             return True
 
-    env = Monitor(make_env(game))
+    def make() -> Any:
+        env = Monitor(make_env(game))
+        return env if not noise else NoisyReward(env, noise, seed)
+
     policy = "MlpPolicy" if game.startswith("CartPole") else "CnnPolicy"
-    agent_env = env if not noise else NoisyReward(env, noise, seed)
+    agent_env = make() if n_envs == 1 else DummyVecEnv([make] * n_envs)
     model = HLGaussDQN(policy, agent_env, loss=loss, seed=seed, **cfg)
     start = time.perf_counter()
     model.learn(steps, callback=Diagnose())
     wall = time.perf_counter() - start
-    returns = [float(r) for r in env.get_episode_rewards()]
-    ends = np.cumsum(env.get_episode_lengths()).tolist()
+    returns = [r for r, _ in episodes]
+    ends = [t for _, t in episodes]
+    if n_envs > 1:
+        cfg["n_envs"] = n_envs
     record = learning_record(
         returns,
         ends,

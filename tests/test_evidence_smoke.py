@@ -126,3 +126,29 @@ def test_long_run_trains_each_loss_with_its_shipped_recipe() -> None:
     for loss in LOSSES:
         got_loss, cfg, _ = config(loss, False, "MinAtar/Breakout-v1", VARIANTS[loss])
         assert {"loss": got_loss, **cfg} == minatar_dqn_kwargs(loss)
+
+
+def test_vectorised_variant_keeps_the_updates_per_transition() -> None:
+    pytest.importorskip("stable_baselines3")
+    from benchmarks.rl_diagnose import config
+
+    spec = ("hl_gauss", "vectorised envs", {"n_envs": 4})
+    _, one, _ = config("hl_gauss", False, "MinAtar/Breakout-v1")
+    _, four, _ = config("hl_gauss_vec4", False, "MinAtar/Breakout-v1", spec)
+    assert one["train_freq"] == 4 * four["train_freq"] and four["n_envs"] == 4
+    assert one["gradient_steps"] == four["gradient_steps"]
+    assert one["target_update_interval"] == four["target_update_interval"]
+    with pytest.raises(ValueError, match="n_envs=3 must divide train_freq=4"):
+        config("x", False, "MinAtar/Breakout-v1", ("hl_gauss", "", {"n_envs": 3}))
+
+
+def test_vectorised_run_logs_episodes_at_their_global_step() -> None:
+    pytest.importorskip("minatar")
+    from benchmarks.rl_diagnose import run_one
+
+    job = ("MinAtar/Breakout-v1", "hl_gauss_vec4", 0, True, 600, ("hl_gauss", "vec", {"n_envs": 4}))
+    _, rec = run_one(job)
+    ends = rec["episode_end_steps"]
+    assert ends == sorted(ends) and 0 < ends[-1] <= 600 and ends[0] % 4 == 0
+    assert len(rec["episode_returns"]) == len(ends) > 4
+    assert rec["hyperparameters"]["n_envs"] == "4"
