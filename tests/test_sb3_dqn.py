@@ -8,6 +8,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
+from gymnasium import spaces
 
 pytest.importorskip("stable_baselines3")
 
@@ -16,21 +17,26 @@ from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.dqn.policies import QNetwork
 from test_sb3_common import DictEnv, collecting_logger
 
 from hlgauss_torch import C51Loss, HLGaussLoss, TwoHotLoss
 from hlgauss_torch import functional as F
 from hlgauss_torch.sb3 import (
     LOSSES,
+    CategoricalDQNPolicy,
     CategoricalQNetwork,
     HLGaussDQN,
     MinAtarCNN,
+    ScalarQNetwork,
     cartpole_dqn_kwargs,
     clip_grad_norm,
+    make_centers,
     register_minatar_envs,
     with_fused_adam,
 )
-from hlgauss_torch.sb3 import dqn as dqn_module
+from hlgauss_torch.sb3.dqn import dqn as dqn_module
+from hlgauss_torch.sb3.dqn import q_network_class
 
 CATEGORICAL = ["hl_gauss", "two_hot", "c51", "mse_categorical"]
 TINY: dict[str, Any] = dict(learning_starts=40, batch_size=16, buffer_size=1000, train_freq=4)
@@ -91,16 +97,53 @@ def test_is_a_dqn_and_network_shapes() -> None:
 @pytest.mark.parametrize(("loss", "cls"), [("two_hot", TwoHotLoss), ("c51", C51Loss)])
 def test_atom_losses_use_atoms(loss: str, cls: type) -> None:
     model = tiny_dqn(loss=loss, num_bins=11)
-    assert model.policy.q_net.head_type == "atoms"
+    assert isinstance(model.policy.q_net, CategoricalQNetwork)
+    assert model.policy.q_net.layout == "atoms"
     th.testing.assert_close(model.q_net.centers, cls(0.0, 50.0, 11).centers)
 
 
-def test_scalar_losses_use_sb3_head() -> None:
-    model = tiny_dqn(loss="huber")
-    assert model.q_net.head_type == "scalar"
+@pytest.mark.parametrize("loss", ["mse", "huber"])
+def test_scalar_losses_use_sb3_head(loss: str) -> None:
+    model = tiny_dqn(loss=loss)
+    for q_net in (model.q_net, model.q_net_target):
+        assert type(q_net) is ScalarQNetwork
+        assert isinstance(q_net, QNetwork) and not isinstance(q_net, CategoricalQNetwork)
     assert model.q_net(th.zeros(3, 4)).shape == (3, 2)
-    with pytest.raises(RuntimeError, match="no logits"):
-        model.q_net.forward_logits(th.zeros(3, 4))
+    assert not hasattr(model.q_net, "forward_logits")
+
+
+def test_policy_builds_the_network_of_its_loss() -> None:
+    for loss in LOSSES:
+        policy = CategoricalDQNPolicy(
+            spaces.Box(-1.0, 1.0, (4,)), spaces.Discrete(2), lambda _: 1e-3, loss=loss
+        )
+        assert type(policy.q_net) is q_network_class(loss)
+        assert policy._get_constructor_parameters()["loss"] == loss
+
+
+def test_renamed_readouts_keep_their_old_names_with_a_warning() -> None:
+    q_net = tiny_dqn(loss="hl_gauss").q_net
+    logits = q_net.forward_logits(th.zeros(3, 4))
+    with pytest.warns(DeprecationWarning, match="use CategoricalQNetwork.value_from_logits"):
+        old = q_net.q_values_from_logits(logits)
+    th.testing.assert_close(old, q_net.value_from_logits(logits))
+    th.testing.assert_close(q_net.probs_from_logits(logits), logits.softmax(-1))
+    with pytest.warns(DeprecationWarning, match="make_centers"):
+        centers = make_centers(0.0, 1.0, 4, head_type="atoms")
+    th.testing.assert_close(centers, make_centers(0.0, 1.0, 4, "atoms"))
+
+
+@pytest.mark.parametrize(("head_type", "loss"), [("scalar", "mse"), ("atoms", "two_hot")])
+def test_deprecated_head_type_builds_the_same_network(head_type: str, loss: str) -> None:
+    with pytest.warns(DeprecationWarning, match="head_type"):
+        model = tiny_dqn(loss=loss, policy_kwargs=dict(head_type=head_type, **SMALL_NET))
+    assert type(model.q_net) is q_network_class(loss)
+    assert "head_type" not in model.policy_kwargs
+    with pytest.warns(DeprecationWarning, match="head_type"):
+        policy = CategoricalDQNPolicy(
+            spaces.Box(-1.0, 1.0, (4,)), spaces.Discrete(2), lambda _: 1e-3, head_type=head_type
+        )
+    assert type(policy.q_net) is q_network_class(loss)
 
 
 def test_cnn_policy_on_minatar_is_one_line() -> None:
@@ -339,7 +382,7 @@ def test_fused_adam_is_the_default_only_where_it_changes_nothing_else(
 
 
 def test_no_fused_adam_where_the_build_cannot_run_it(monkeypatch: pytest.MonkeyPatch) -> None:
-    from hlgauss_torch.sb3 import common
+    from hlgauss_torch.sb3.common import optim as common
 
     assert common._fused_adam_supported("cpu")  # this PyTorch (2.4+) runs it on the CPU
     monkeypatch.setattr(common, "_fused_adam_supported", lambda device_type: False)
@@ -492,7 +535,7 @@ def test_save_load_round_trip(loss: str, tmp_path: Any) -> None:
     for name in ("loss", "v_min", "v_max", "num_bins", "sigma", "sigma_ratio", "double_q"):
         assert getattr(loaded, name) == getattr(model, name), name
     assert loaded.n_steps == 2
-    assert loaded.q_net.head_type == model.q_net.head_type
+    assert type(loaded.q_net) is type(model.q_net) is q_network_class(loss)
     if loss != "huber":
         th.testing.assert_close(
             loaded.q_net.forward_logits(th.as_tensor(obs)),

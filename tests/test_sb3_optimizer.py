@@ -12,7 +12,7 @@ pytest.importorskip("stable_baselines3")
 from stable_baselines3 import PPO, SAC
 
 from hlgauss_torch.sb3 import HLGaussPPO, HLGaussSAC
-from hlgauss_torch.sb3.common import _fused_adam_supported
+from hlgauss_torch.sb3.common.optim import _fused_adam_supported
 
 pytestmark = pytest.mark.skipif(
     not _fused_adam_supported("cpu"), reason="this PyTorch build runs no fused Adam on the CPU"

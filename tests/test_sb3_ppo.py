@@ -42,7 +42,7 @@ def test_is_a_ppo_with_categorical_critic() -> None:
     assert isinstance(policy, CategoricalActorCriticPolicy)
     assert isinstance(policy.value_net, CategoricalValueHead)
     obs = th.randn(6, 4)
-    logits = policy.predict_value_logits(obs)
+    logits = policy.forward_value_logits(obs)
     assert logits.shape == (6, 21)
     expected = (logits.softmax(-1) * policy.value_net.centers).sum(-1, keepdim=True)
     th.testing.assert_close(policy.predict_values(obs), expected)
@@ -55,6 +55,13 @@ def test_is_a_ppo_with_categorical_critic() -> None:
     th.testing.assert_close(logits2, logits)
     th.testing.assert_close(log_prob2, log_prob)
     th.testing.assert_close(policy.value_net.centers, HLGaussLoss(0.0, 50.0, 21).centers)
+    with pytest.warns(DeprecationWarning, match="use CategoricalActorCriticPolicy.forward_value"):
+        th.testing.assert_close(policy.predict_value_logits(obs), logits)
+    latent = th.zeros(2, policy.mlp_extractor.latent_dim_vf)
+    with pytest.warns(DeprecationWarning, match="use CategoricalValueHead.forward_logits"):
+        th.testing.assert_close(
+            policy.value_net.logits(latent), policy.value_net.forward_logits(latent)
+        )
 
 
 def test_optimizer_covers_every_parameter_and_the_new_head() -> None:

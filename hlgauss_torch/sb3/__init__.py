@@ -1,5 +1,8 @@
 """Stable-Baselines3 integration: ``HLGaussDQN``, ``HLGaussPPO``, ``HLGaussSAC``, policies.
 
+Laid out as SB3 is: :mod:`.dqn`, :mod:`.ppo` and :mod:`.sac` each hold an algorithm and its
+policies, :mod:`.common` what they share.
+
 Needs the optional extra: ``pip install "hlgauss-torch[sb3]"`` (stable-baselines3 and
 gymnasium). See Farebrother et al. 2024, arXiv 2403.03950.
 
@@ -17,23 +20,33 @@ except ImportError as e:  # pragma: no cover - exercised in a subprocess by the 
         f'({e}). Install them with: pip install "hlgauss-torch[sb3]"'
     ) from e
 
-from .common import OutOfSupportWarning, clip_grad_norm, register_minatar_envs, with_fused_adam
-from .dqn import LOSSES, HLGaussDQN
-from .hyperparams import cartpole_dqn_kwargs, minatar_dqn_kwargs
-from .policies import (
-    CategoricalActorCriticCnnPolicy,
-    CategoricalActorCriticPolicy,
-    CategoricalCnnPolicy,
-    CategoricalDQNPolicy,
-    CategoricalMultiInputActorCriticPolicy,
-    CategoricalMultiInputPolicy,
-    CategoricalQNetwork,
-    CategoricalValueHead,
+from .common import (
     MinAtarCNN,
+    OutOfSupportWarning,
+    cartpole_dqn_kwargs,
+    clip_grad_norm,
     default_cnn_extractor,
     make_centers,
+    minatar_dqn_kwargs,
+    register_minatar_envs,
+    with_fused_adam,
 )
-from .ppo import HLGaussPPO
+from .dqn import (
+    LOSSES,
+    CategoricalCnnPolicy,
+    CategoricalDQNPolicy,
+    CategoricalMultiInputPolicy,
+    CategoricalQNetwork,
+    HLGaussDQN,
+    ScalarQNetwork,
+)
+from .ppo import (
+    CategoricalActorCriticCnnPolicy,
+    CategoricalActorCriticPolicy,
+    CategoricalMultiInputActorCriticPolicy,
+    CategoricalValueHead,
+    HLGaussPPO,
+)
 from .sac import (
     CategoricalContinuousCritic,
     CategoricalSACCnnPolicy,
@@ -61,6 +74,7 @@ __all__ = [
     "HLGaussSAC",
     "MinAtarCNN",
     "OutOfSupportWarning",
+    "ScalarQNetwork",
     "cartpole_dqn_kwargs",
     "clip_grad_norm",
     "default_cnn_extractor",

@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from typing import Any, ClassVar, Literal, TypeVar
+import warnings
+from typing import Any, ClassVar, TypeVar, cast
 
 import torch as th
 from stable_baselines3.common.buffers import ReplayBuffer
@@ -12,24 +13,29 @@ from stable_baselines3.dqn import DQN
 from torch import nn
 from torch.nn import functional as torch_f
 
-from .. import functional as F
-from ..losses import C51Loss, HLGaussLoss, TwoHotLoss
-from .common import (
+from ... import functional as F
+from ..._validation import check_choice
+from ...losses import C51Loss, HLGaussLoss, TwoHotLoss
+from ..common.minatar import maybe_register_minatar
+from ..common.optim import clip_grad_norm, with_fused_adam
+from ..common.out_of_support import OutOfSupportMonitor, target_range_stats
+from ..common.support import (
     DEFAULT_SIGMA_RATIO,
-    OutOfSupportMonitor,
-    check_sigma,
-    clip_grad_norm,
-    maybe_register_minatar,
-    resolve_support,
-    target_range_stats,
-    with_fused_adam,
+    check_algorithm_args,
+    check_centers,
+    check_policy,
 )
 from .policies import (
+    LOSSES,
+    SCALAR_LOSSES,
     CategoricalCnnPolicy,
     CategoricalDQNPolicy,
     CategoricalMultiInputPolicy,
     CategoricalQNetwork,
-    HeadType,
+    DQNLoss,
+    ScalarQNetwork,
+    loss_for_head_type,
+    q_network_class,
 )
 
 __all__ = ["LOSSES", "DQNLoss", "HLGaussDQN"]
@@ -39,16 +45,25 @@ _ENTROPY_CHUNK = 64
 
 SelfHLGaussDQN = TypeVar("SelfHLGaussDQN", bound="HLGaussDQN")
 
-DQNLoss = Literal["hl_gauss", "two_hot", "c51", "mse", "huber", "mse_categorical"]
-LOSSES: tuple[str, ...] = ("hl_gauss", "two_hot", "c51", "mse", "huber", "mse_categorical")
-_HEAD_FOR_LOSS: dict[str, HeadType] = {
-    "hl_gauss": "histogram",
-    "mse_categorical": "histogram",
-    "two_hot": "atoms",
-    "c51": "atoms",
-    "mse": "scalar",
-    "huber": "scalar",
-}
+_SCALAR_LOSS_FNS = {"mse": torch_f.mse_loss, "huber": torch_f.smooth_l1_loss}
+
+
+def _check_head_type(policy_kwargs: dict[str, Any], loss: str) -> None:
+    """Drops the deprecated ``policy_kwargs["head_type"]``, refusing one that does not fit."""
+    head_type = policy_kwargs.pop("head_type", None)
+    if head_type is None:
+        return
+    if loss_for_head_type(loss, head_type) != loss:
+        raise ValueError(
+            f"policy_kwargs['head_type']={head_type!r} does not fit loss={loss!r}; leave "
+            "head_type out: the policy builds the network the loss trains"
+        )
+    warnings.warn(
+        "policy_kwargs['head_type'] is deprecated: the policy builds the network the loss "
+        "trains; leave head_type out",
+        DeprecationWarning,
+        stacklevel=3,
+    )
 
 
 class HLGaussDQN(DQN):
@@ -56,7 +71,7 @@ class HLGaussDQN(DQN):
 
     A subclass of SB3's ``DQN`` (``isinstance(model, DQN)`` holds) that accepts every ``DQN``
     argument in the same place and overrides only the policy and :meth:`train`. The
-    Q-network (:class:`~hlgauss_torch.sb3.policies.CategoricalQNetwork`) outputs ``K``
+    Q-network (:class:`~hlgauss_torch.sb3.CategoricalQNetwork`) outputs ``K``
     logits per action; its ``forward`` returns the expected Q-values, so ``predict``,
     epsilon-greedy exploration, ``evaluate_policy``, target-network updates, n-step replay,
     vectorised environments and callbacks are SB3's own.
@@ -77,7 +92,8 @@ class HLGaussDQN(DQN):
       distribution for ``a*``.
     * ``"mse_categorical"``: MSE between the categorical head's expected value and ``y`` (the
       paper's §5.1.1 ablation: the same network, trained by regression).
-    * ``"mse"`` and ``"huber"``: SB3's scalar Q-network and DQN maths; the support arguments
+    * ``"mse"`` and ``"huber"``: SB3's scalar Q-network
+      (:class:`~hlgauss_torch.sb3.ScalarQNetwork`) and DQN maths; the support arguments
       are unused except for the ``train/target_out_of_support`` diagnostic. With the same
       seed and optimizer, ``loss="huber"`` trains to exactly the parameters SB3's ``DQN``
       does (gradient clipping included: :func:`~hlgauss_torch.sb3.clip_grad_norm` is
@@ -122,7 +138,7 @@ class HLGaussDQN(DQN):
 
     Args:
         policy: ``"MlpPolicy"``, ``"CnnPolicy"`` (``NatureCNN``, with SB3's checks, for images
-            of at least 36x36, :class:`~hlgauss_torch.sb3.policies.MinAtarCNN` for smaller
+            of at least 36x36, :class:`~hlgauss_torch.sb3.MinAtarCNN` for smaller
             ones such as MinAtar), ``"MultiInputPolicy"`` or a policy class.
         env: Environment or its id; ids ``"MinAtar/..."`` are registered on the fly.
         loss: One of ``"hl_gauss"`` (default), ``"two_hot"``, ``"c51"``, ``"mse"``,
@@ -159,8 +175,8 @@ class HLGaussDQN(DQN):
         "CnnPolicy": CategoricalCnnPolicy,
         "MultiInputPolicy": CategoricalMultiInputPolicy,
     }
-    q_net: CategoricalQNetwork
-    q_net_target: CategoricalQNetwork
+    q_net: CategoricalQNetwork | ScalarQNetwork
+    q_net_target: CategoricalQNetwork | ScalarQNetwork
     policy: CategoricalDQNPolicy
 
     def __init__(
@@ -200,21 +216,24 @@ class HLGaussDQN(DQN):
         sigma_ratio: float = DEFAULT_SIGMA_RATIO,
         double_q: bool = False,
     ) -> None:
-        # Validate before SB3 builds the environment, so bad arguments fail fast.
-        F.check_choice("loss", loss, LOSSES)
-        check_sigma(sigma, sigma_ratio)
-        kwargs, v_min_, v_max_, num_bins_ = resolve_support(policy_kwargs, v_min, v_max, num_bins)
-        head_type = _HEAD_FOR_LOSS[loss]
-        if kwargs.get("head_type", head_type) != head_type:
+        check_choice("loss", loss, LOSSES)
+        kwargs, v_min_, v_max_, num_bins_ = check_algorithm_args(
+            "HLGaussDQN",
+            policy,
+            CategoricalDQNPolicy,
+            policy_kwargs,
+            v_min,
+            v_max,
+            num_bins,
+            sigma,
+            sigma_ratio,
+        )
+        if kwargs.get("loss", loss) != loss:
             raise ValueError(
-                f"policy_kwargs['head_type']={kwargs['head_type']!r} does not fit "
-                f"loss={loss!r}, which needs head_type={head_type!r}; leave head_type out"
+                f"loss is given twice with different values: loss={loss!r} and "
+                f"policy_kwargs['loss']={kwargs['loss']!r}; pass it once"
             )
-        kwargs["head_type"] = head_type
-        if isinstance(policy, type) and not issubclass(policy, CategoricalDQNPolicy):
-            raise TypeError(
-                f"HLGaussDQN needs a CategoricalDQNPolicy (or a subclass), got {policy.__name__}"
-            )
+        _check_head_type(kwargs, loss)
         maybe_register_minatar(env)
         super().__init__(
             policy,
@@ -255,13 +274,13 @@ class HLGaussDQN(DQN):
             self._setup_model()
 
     def _setup_model(self) -> None:
-        self.policy_kwargs = with_fused_adam(self.policy_kwargs, self.device)
+        # The policy builds the network the loss trains. ``head_type`` is what models saved
+        # before the loss was passed to the policy carry instead; the loss decides.
+        kwargs = {k: v for k, v in self.policy_kwargs.items() if k != "head_type"}
+        self.policy_kwargs = with_fused_adam({**kwargs, "loss": self.loss}, self.device)
         super()._setup_model()
-        if not isinstance(self.q_net, CategoricalQNetwork):
-            raise TypeError(
-                "HLGaussDQN needs a CategoricalDQNPolicy (or a subclass) whose q_net is a "
-                f"CategoricalQNetwork, got {type(self.policy).__name__}"
-            )
+        check_policy(type(self).__name__, self.policy, CategoricalDQNPolicy)
+        check_policy(type(self).__name__, self.q_net, q_network_class(self.loss))
         # Inside training the TD targets come from the network, so the losses' NaN check
         # (validate_args=True) would only add a device sync (``bool(isnan(target).any())``)
         # to every gradient step; validate_args=False skips it. A NaN target then gives a
@@ -287,16 +306,16 @@ class HLGaussDQN(DQN):
         )
         if self._loss_fn is not None:
             self._loss_fn = self._loss_fn.to(self.device)
-            centers = self._loss_fn.centers
-            if not th.allclose(centers, self.q_net.centers.to(centers.device)):
-                raise ValueError(
-                    f"the policy's support (head_type={self.q_net.head_type!r}) does not match "
-                    f"loss={self.loss!r}; a custom policy must build its centres with "
-                    "hlgauss_torch.sb3.policies.make_centers"
-                )
+            q_net = cast(CategoricalQNetwork, self.q_net)
+            check_centers(type(self).__name__, q_net.centers, self._loss_fn.centers)
 
     def train(self, gradient_steps: int, batch_size: int = 100) -> None:
-        """Runs ``gradient_steps`` updates on minibatches of ``batch_size`` replay samples."""
+        """Runs ``gradient_steps`` updates on minibatches of ``batch_size`` replay samples.
+
+        Follows stable-baselines3 2.9.2's ``DQN.train``: the same sampling, n-step discounts,
+        gradient clipping and logging, with :meth:`_loss` in place of its TD loss and the
+        statistics synced once per call.
+        """
         self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
         # The diagnostics' inputs are kept (detached) and reduced in batches of steps, in a few
@@ -349,7 +368,7 @@ class HLGaussDQN(DQN):
         self.logger.record("train/target_out_of_support", target_stats[0])
         self.logger.record("train/target_min", target_stats[1])
         self.logger.record("train/target_max", target_stats[2])
-        if self.q_net.is_categorical:
+        if self.loss not in SCALAR_LOSSES:
             self.logger.record("train/q_entropy", q_entropy)
             # the scalar losses do not clip their targets: nothing to warn about
             self._out_of_support.update(target_stats, self.num_timesteps, self.logger)
@@ -410,16 +429,13 @@ class HLGaussDQN(DQN):
             ``(loss, TD targets (B, 1), detached logits (B, K) of the taken actions)``; the
             logits are ``None`` for the scalar losses. No host sync.
         """
-        categorical = self.q_net.is_categorical
         with th.no_grad():
-            if categorical:
-                next_logits = self.q_net_target.forward_logits(next_observations)  # (B, A, K)
-                if self.loss == "c51":  # the greedy action's distribution is the target's
-                    next_probs = th.softmax(next_logits.float(), dim=-1)
-                    next_q = next_probs @ self.q_net_target.centers  # (B, A)
-                else:  # one pass on CPU, no (B, A, K) probabilities
-                    next_q = self.q_net_target.q_values_from_logits(next_logits)
-            else:
+            if self.loss == "c51":  # the greedy action's distribution is the target's
+                q_net_target = cast(CategoricalQNetwork, self.q_net_target)
+                next_logits = q_net_target.forward_logits(next_observations)  # (B, A, K)
+                next_probs = q_net_target.probs_from_logits(next_logits)
+                next_q = next_probs @ q_net_target.centers  # (B, A)
+            else:  # on CPU, one pass without (B, A, K) probabilities for a categorical head
                 next_q = self.q_net_target(next_observations)
             if self.double_q:
                 next_actions = self.q_net(next_observations).argmax(dim=1, keepdim=True)
@@ -435,15 +451,12 @@ class HLGaussDQN(DQN):
                     greedy.squeeze(1), rewards, discounts, dones
                 )
 
-        if not categorical:
+        if self.loss in SCALAR_LOSSES:
             current_q = self.q_net(observations).gather(1, actions.long())
-            if self.loss == "huber":
-                loss = torch_f.smooth_l1_loss(current_q, target_q)
-            else:
-                loss = torch_f.mse_loss(current_q, target_q)
-            return loss, target_q, None
+            return _SCALAR_LOSS_FNS[self.loss](current_q, target_q), target_q, None
 
-        logits = self.q_net.forward_logits(observations)  # (B, A, K)
+        q_net = cast(CategoricalQNetwork, self.q_net)  # the network of every other loss
+        logits = q_net.forward_logits(observations)  # (B, A, K)
         b, a, k = logits.shape
         # the taken actions' rows of the (B * A, K) logits: a row copy whose backward adds
         # rows, where gather over (B, A, K) indexes element by element (about 40 us a step)
@@ -452,7 +465,7 @@ class HLGaussDQN(DQN):
         if self.loss == "c51":
             loss = self._loss_fn(current_logits, target_probs)  # type: ignore[misc]
         elif self.loss == "mse_categorical":
-            current_q = self.q_net.q_values_from_logits(current_logits)  # (B,)
+            current_q = q_net.value_from_logits(current_logits)  # (B,)
             loss = torch_f.mse_loss(current_q, target_q.squeeze(-1))
         else:
             loss = self._loss_fn(current_logits, target_q)  # type: ignore[misc]
@@ -467,7 +480,10 @@ class HLGaussDQN(DQN):
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
     ) -> SelfHLGaussDQN:
-        """Trains for ``total_timesteps`` environment steps; see SB3's ``DQN.learn``."""
+        """Trains for ``total_timesteps`` environment steps.
+
+        Follows stable-baselines3 2.9.2's ``DQN.learn`` (its signature and defaults).
+        """
         return super().learn(
             total_timesteps=total_timesteps,
             callback=callback,

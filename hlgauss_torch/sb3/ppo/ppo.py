@@ -13,16 +13,16 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedul
 from stable_baselines3.common.utils import explained_variance
 from stable_baselines3.ppo import PPO
 
-from .. import functional as F
-from ..losses import HLGaussLoss
-from .common import (
+from ... import functional as F
+from ...losses import HLGaussLoss
+from ..common.minatar import maybe_register_minatar
+from ..common.optim import clip_grad_norm, with_fused_adam
+from ..common.out_of_support import OutOfSupportMonitor
+from ..common.support import (
     DEFAULT_SIGMA_RATIO,
-    OutOfSupportMonitor,
-    check_sigma,
-    clip_grad_norm,
-    maybe_register_minatar,
-    resolve_support,
-    with_fused_adam,
+    check_algorithm_args,
+    check_centers,
+    check_policy,
 )
 from .policies import (
     CategoricalActorCriticCnnPolicy,
@@ -39,7 +39,7 @@ class HLGaussPPO(PPO):
     """PPO whose critic is trained by classification: HL-Gauss cross-entropy vs the returns.
 
     A subclass of SB3's ``PPO`` that accepts every ``PPO`` argument in the same place. The
-    policy (:class:`~hlgauss_torch.sb3.policies.CategoricalActorCriticPolicy`) has a value
+    policy (:class:`~hlgauss_torch.sb3.CategoricalActorCriticPolicy`) has a value
     head with ``K`` logits over bins with edges ``linspace(v_min, v_max, K + 1)``; its expected
     value is what rollouts, GAE and time-limit bootstrapping use, unchanged. The value loss
     is the HL-Gauss cross-entropy of the value logits against the TD(lambda) returns, as the
@@ -82,7 +82,7 @@ class HLGaussPPO(PPO):
 
     Args:
         policy: ``"MlpPolicy"``, ``"CnnPolicy"`` (``NatureCNN``, with SB3's checks, for images
-            of at least 36x36, :class:`~hlgauss_torch.sb3.policies.MinAtarCNN` for smaller ones),
+            of at least 36x36, :class:`~hlgauss_torch.sb3.MinAtarCNN` for smaller ones),
             ``"MultiInputPolicy"`` or a policy class.
         env: Environment or its id; ids ``"MinAtar/..."`` are registered on the fly.
         v_min: Lower end of the value support in return units (default -10). May be given
@@ -150,17 +150,21 @@ class HLGaussPPO(PPO):
         sigma: float | None = None,
         sigma_ratio: float = DEFAULT_SIGMA_RATIO,
     ) -> None:
-        check_sigma(sigma, sigma_ratio)
-        kwargs, v_min_, v_max_, num_bins_ = resolve_support(policy_kwargs, v_min, v_max, num_bins)
+        kwargs, v_min_, v_max_, num_bins_ = check_algorithm_args(
+            "HLGaussPPO",
+            policy,
+            CategoricalActorCriticPolicy,
+            policy_kwargs,
+            v_min,
+            v_max,
+            num_bins,
+            sigma,
+            sigma_ratio,
+        )
         if isinstance(clip_range_vf, (int, float)) and not clip_range_vf > 0:
             raise ValueError(
                 f"clip_range_vf must be > 0 (return units) or None to disable it, "
                 f"got {clip_range_vf}"
-            )
-        if isinstance(policy, type) and not issubclass(policy, CategoricalActorCriticPolicy):
-            raise TypeError(
-                "HLGaussPPO needs a CategoricalActorCriticPolicy (or a subclass), got "
-                f"{policy.__name__}"
             )
         maybe_register_minatar(env)
         super().__init__(
@@ -205,11 +209,7 @@ class HLGaussPPO(PPO):
             self.policy_kwargs, self.device, adam_defaults={"eps": 1e-5}
         )
         super()._setup_model()
-        if not isinstance(self.policy, CategoricalActorCriticPolicy):
-            raise TypeError(
-                "HLGaussPPO needs a CategoricalActorCriticPolicy (or a subclass), got "
-                f"{type(self.policy).__name__}"
-            )
+        check_policy(type(self).__name__, self.policy, CategoricalActorCriticPolicy)
         # validate_args=False: the returns come from the rollout buffer and are finite, and
         # the NaN check would cost a device sync per minibatch.
         self._value_loss_fn = HLGaussLoss(
@@ -225,11 +225,15 @@ class HLGaussPPO(PPO):
             type(self).__name__, "returns", self.v_min, self.v_max
         )
         centers = self.policy.value_net.centers
-        if not th.allclose(self._value_loss_fn.centers, centers.to(self.device)):
-            raise ValueError("the policy's value support does not match v_min, v_max, num_bins")
+        check_centers(type(self).__name__, centers, self._value_loss_fn.centers)
 
     def train(self) -> None:
-        """Updates policy and critic on the rollout buffer (``n_epochs`` passes)."""
+        """Updates policy and critic on the rollout buffer (``n_epochs`` passes).
+
+        Follows stable-baselines3 2.9.2's ``PPO.train``, with the HL-Gauss cross-entropy as
+        the value loss (``clip_range_vf`` masks samples out of it) and the statistics summed on
+        the device and synced once per call.
+        """
         self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
         clip_range = self.clip_range(self._current_progress_remaining)  # type: ignore[operator]
@@ -381,7 +385,10 @@ class HLGaussPPO(PPO):
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
     ) -> SelfHLGaussPPO:
-        """Trains for ``total_timesteps`` environment steps; see SB3's ``PPO.learn``."""
+        """Trains for ``total_timesteps`` environment steps.
+
+        Follows stable-baselines3 2.9.2's ``PPO.learn`` (its signature and defaults).
+        """
         return super().learn(
             total_timesteps=total_timesteps,
             callback=callback,

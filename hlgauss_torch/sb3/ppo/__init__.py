@@ -1,0 +1,17 @@
+"""``HLGaussPPO`` and its policies (mirrors ``stable_baselines3.ppo``)."""
+
+from .policies import (
+    CategoricalActorCriticCnnPolicy,
+    CategoricalActorCriticPolicy,
+    CategoricalMultiInputActorCriticPolicy,
+    CategoricalValueHead,
+)
+from .ppo import HLGaussPPO
+
+__all__ = [
+    "CategoricalActorCriticCnnPolicy",
+    "CategoricalActorCriticPolicy",
+    "CategoricalMultiInputActorCriticPolicy",
+    "CategoricalValueHead",
+    "HLGaussPPO",
+]
