@@ -14,7 +14,13 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from test_sb3_common import DictEnv, collecting_logger
 
 from hlgauss_torch import HLGaussLoss
-from hlgauss_torch.sb3 import CategoricalContinuousCritic, HLGaussSAC
+from hlgauss_torch.sb3 import (
+    CategoricalContinuousCritic,
+    CategoricalSACPolicy,
+    HLGaussDQN,
+    HLGaussPPO,
+    HLGaussSAC,
+)
 
 
 def tiny_sac(env: Any = "Pendulum-v1", **kwargs: Any) -> HLGaussSAC:
@@ -74,13 +80,50 @@ def test_save_load_round_trip(tmp_path: Any) -> None:
     assert evaluate_policy(loaded, make_vec_env("Pendulum-v1"), n_eval_episodes=1)[0] < 0
 
 
-def test_bad_arguments() -> None:
-    with pytest.raises(ValueError):
-        HLGaussSAC("MlpPolicy", "Pendulum-v1", v_min=0.0, v_max=0.0)
-    with pytest.raises(TypeError, match="CategoricalSACPolicy"):
-        from stable_baselines3.sac.policies import SACPolicy
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        (dict(v_min=1.0, v_max=1.0), "v_min must be < v_max"),
+        (dict(v_min=5.0, v_max=-5.0), "v_min must be < v_max"),
+        (dict(num_bins=1), "num_bins"),
+        (dict(num_bins=2.5), "num_bins"),
+        (dict(sigma=-1.0), "sigma"),
+        (dict(sigma=float("inf")), "sigma"),
+        (dict(sigma_ratio=0.0), "sigma_ratio"),
+        (dict(v_min=float("nan")), "v_min must be finite"),
+        (dict(v_min=0.0, policy_kwargs=dict(v_min=1.0)), "v_min is given twice"),
+    ],
+)
+def test_bad_arguments_raise_value_error(kwargs: dict[str, Any], match: str) -> None:
+    # as HLGaussDQN and HLGaussPPO: before SB3 builds the environment, naming the argument
+    with pytest.raises(ValueError, match=match):
+        HLGaussSAC("MlpPolicy", "Pendulum-v1", **kwargs)
+    for other, env in ((HLGaussDQN, "CartPole-v1"), (HLGaussPPO, "CartPole-v1")):
+        with pytest.raises(ValueError, match=match):
+            other("MlpPolicy", env, **kwargs)
 
+
+def test_an_sb3_policy_is_rejected_at_construction_and_on_setup() -> None:
+    from stable_baselines3.sac.policies import SACPolicy
+
+    with pytest.raises(TypeError, match="HLGaussSAC needs a CategoricalSACPolicy"):
         HLGaussSAC(SACPolicy, "Pendulum-v1")
+    model = HLGaussSAC("MlpPolicy", "Pendulum-v1", buffer_size=100, _init_setup_model=False)
+    model.policy_class = SACPolicy  # what load() would build from a foreign zip
+    model.policy_kwargs = {}
+    with pytest.raises(TypeError, match="HLGaussSAC needs a CategoricalSACPolicy"):
+        model._setup_model()
+
+
+def test_critics_on_another_support_are_rejected() -> None:
+    class OtherCentres(CategoricalSACPolicy):
+        def make_critic(self, features_extractor: Any = None) -> CategoricalContinuousCritic:
+            critic = super().make_critic(features_extractor)
+            critic.centers = critic.centers + 1.0
+            return critic
+
+    with pytest.raises(ValueError, match="HLGaussSAC: the policy's centres do not match"):
+        HLGaussSAC(OtherCentres, "Pendulum-v1", buffer_size=100)
 
 
 def test_cnn_policy_learns_on_an_image_env() -> None:

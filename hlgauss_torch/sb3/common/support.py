@@ -119,8 +119,8 @@ def resolve_support(
         resolved[name] = value
     try:
         check_range(resolved["v_min"], resolved["v_max"], resolved["num_bins"])
-    except TypeError as e:
-        raise ValueError(str(e)) from e
+    except (TypeError, ValueError) as e:  # named as the algorithms' arguments are
+        raise ValueError(str(e).replace("min_value", "v_min").replace("max_value", "v_max")) from e
     vmin, vmax, k = float(resolved["v_min"]), float(resolved["v_max"]), int(resolved["num_bins"])
     kwargs.update(v_min=vmin, v_max=vmax, num_bins=k)
     return kwargs, vmin, vmax, k
