@@ -1,8 +1,9 @@
-"""Models saved by version 0.1.0 load: their pickles name the module paths of that layout.
+"""Models saved with the single-module layout load: their pickles name its module paths.
 
-``tests/data/sb3_legacy/*.zip`` were saved by 0.1.0's ``HLGaussDQN`` (``loss="hl_gauss"`` and
-``loss="mse"``), ``HLGaussPPO`` and ``HLGaussSAC``; ``expected.json`` holds their outputs on a
-few observations at that time.
+``tests/data/sb3_legacy/*.zip`` were saved by ``HLGaussDQN`` (``loss="hl_gauss"`` and
+``loss="mse"``, whose scalar network was the categorical class with ``head_type="scalar"``),
+``HLGaussPPO`` and ``HLGaussSAC`` when their policies lived in ``hlgauss_torch.sb3.policies``
+and ``hlgauss_torch.sb3.sac``; ``expected.json`` holds their outputs on a few observations.
 """
 
 from __future__ import annotations

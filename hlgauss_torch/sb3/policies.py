@@ -1,4 +1,4 @@
-"""The DQN and PPO policies under the module path models saved by version 0.1.0 name.
+"""The DQN and PPO policies under the module path that models saved before the SB3 layout name.
 
 SB3's ``save`` pickles the policy class by its import path, so this module keeps that path
 loadable. Import the policies from :mod:`hlgauss_torch.sb3`; they live in
