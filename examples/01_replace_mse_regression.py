@@ -61,7 +61,7 @@ def predict(kind: str, model: nn.Module, inputs: torch.Tensor) -> torch.Tensor:
     out = model(inputs)
     if kind == "mse":
         return out
-    return (hl_gauss if kind == "hl_gauss" else two_hot).value(out)
+    return (hl_gauss if kind == "hl_gauss" else two_hot).value_from_logits(out)
 
 
 def train(kind: str, seed: int) -> tuple[nn.Module, float]:

@@ -121,7 +121,7 @@ print("symexp(symlog(x)) / x - 1:", (symexp(symlog(small)) / small - 1).tolist()
 edges = transformed_edges(-1000.0, 1000.0, 51, SymlogTransform())
 print("symlog-spaced edges near 0:", [round(v, 3) for v in edges[24:28].tolist()])
 print("... and at the ends:", [round(v, 1) for v in edges[:3].tolist()])
-loss = HLGaussLoss(support=edges, sigma=0.5)
+loss = HLGaussLoss(edges=edges, sigma=0.5)
 print(loss)
 
 # the same range the usual way: HL-Gauss on symlog(targets), uniform bins in symlog space

@@ -377,7 +377,7 @@ def hl_gauss_loss(
 def two_hot_loss(
     logits: Tensor,
     target: Tensor,
-    locations: Tensor,
+    centers: Tensor,
     reduction: str,
     weight: Tensor | None,
     mask: Tensor | None,
@@ -385,12 +385,12 @@ def two_hot_loss(
     validate_args: bool,
     uniform: tuple[float, float] | None = None,
 ) -> Tensor:
-    """:func:`hlgauss_torch.functional.two_hot_loss` with the atoms' spacing.
+    """:func:`hlgauss_torch.functional.two_hot_loss` with the centres' spacing.
 
-    ``uniform`` is ``(locations[0], spacing)`` for uniform atoms (the kernels then locate the
+    ``uniform`` is ``(centers[0], spacing)`` for uniform centres (the kernels then locate the
     pair arithmetically).
     """
-    batch, dtype = _check_call(logits, locations, "atoms", locations.numel(), target, weight, mask)
+    batch, dtype = _check_call(logits, centers, "centers", centers.numel(), target, weight, mask)
     device_type = logits.device.type
     path = B.pick("two_hot", device_type, dtype, logits.numel())
     # the kernel builds the pair in each row and counts NaN targets on the way
@@ -401,11 +401,11 @@ def two_hot_loss(
     flat, t, fold, mask, weight = inputs
     if path == B.NATIVE_ROWS:
         out, nans = native.row_target_cross_entropy(
-            flat, t, "two_hot", locations, uniform, fold.rows, fold.scale or 1.0, fold.per_row
+            flat, t, "two_hot", centers, uniform, fold.rows, fold.scale or 1.0, fold.per_row
         )
         return _native_result(out, nans, nan_policy, validate_args, batch, fold, weight, mask)
     with no_autocast(device_type):
-        index, weights = two_hot_pair(t, locations)
+        index, weights = two_hot_pair(t, centers)
         if path in B.DENSE_PATHS:
             p = torch.zeros_like(flat, memory_format=torch.contiguous_format)
             p.scatter_(1, index, weights)

@@ -154,14 +154,14 @@ def hl_gauss_window_fast(
     return start, p.div_(p.sum(-1, keepdim=True))
 
 
-def two_hot_pair(target: Tensor, locations: Tensor) -> tuple[Tensor, Tensor]:
+def two_hot_pair(target: Tensor, centers: Tensor) -> tuple[Tensor, Tensor]:
     """Indices ``(*batch, 2)`` and weights ``(*batch, 2)`` of the Two-Hot distribution.
 
     The pair is found by binary search (one op, exact at atoms, for uniform atoms too) and
     split by the atoms themselves, so ``p_lo z_lo + p_hi z_hi = y`` up to rounding.
     """
     dtype = compute_dtype(target.dtype)
-    z = locations.to(dtype)
+    z = centers.to(dtype)
     k = z.numel()
     y = torch.clamp(target.detach().to(dtype), z[0], z[-1])
     y_idx = torch.nan_to_num(y, nan=0.0).contiguous()

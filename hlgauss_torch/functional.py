@@ -9,7 +9,9 @@ call (:mod:`hlgauss_torch._backend`). Conventions:
 * scalar targets are ``(*batch)`` or ``(*batch, 1)`` (the layout of Stable-Baselines3);
 * computation happens in at least float32 (bf16/fp16 logits are upcast, autocast is
   disabled inside), and losses are returned in that dtype;
-* targets never receive a gradient.
+* targets never receive a gradient;
+* ``edges`` are the ``K + 1`` bin edges of HL-Gauss; ``centers`` are the ``K`` values the bins
+  stand for (HL-Gauss's bin centres, the atoms of Two-Hot and C51), the ones readouts average.
 
 References:
     Farebrother et al. 2024, "Stop Regressing: Training Value Functions via Classification for
@@ -25,7 +27,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from . import _backend, _cross_entropy, _targets, native
+from . import _backend, _cross_entropy, _deprecation, _targets, native
 from ._autograd import no_autocast
 from ._validation import (
     NAN_POLICIES,
@@ -173,7 +175,8 @@ def hl_gauss_loss(
 # --------------------------------------------------------------------------------------------
 
 
-def two_hot_probs(target: Tensor, locations: Tensor) -> Tensor:
+@_deprecation.legacy_arguments(renamed={"locations": "centers"})
+def two_hot_probs(target: Tensor, centers: Tensor) -> Tensor:
     """Two-Hot target distribution (paper §3.1, eq. 3.3 with the weights the right way round).
 
     For ``z_i <= y <= z_{i+1}``: ``p_i = (z_{i+1} - y) / (z_{i+1} - z_i)`` and
@@ -182,7 +185,7 @@ def two_hot_probs(target: Tensor, locations: Tensor) -> Tensor:
 
     Args:
         target: ``(*batch)`` targets in value units.
-        locations: ``(K,)`` increasing atoms.
+        centers: ``(K,)`` increasing centres (atoms).
 
     Returns:
         ``(*batch, K)`` probabilities.
@@ -193,18 +196,17 @@ def two_hot_probs(target: Tensor, locations: Tensor) -> Tensor:
         tensor([[0.0000, 0.7500, 0.2500],
                 [0.0000, 0.0000, 1.0000]])
     """
-    check_support_device(target, locations, "atoms", "target")
-    index, weights = _targets.two_hot_pair(target, locations)
-    out = torch.zeros(
-        (*target.shape, locations.numel()), dtype=weights.dtype, device=weights.device
-    )
+    check_support_device(target, centers, "centers", "target")
+    index, weights = _targets.two_hot_pair(target, centers)
+    out = torch.zeros((*target.shape, centers.numel()), dtype=weights.dtype, device=weights.device)
     return out.scatter_add_(-1, index, weights)
 
 
+@_deprecation.legacy_arguments(renamed={"locations": "centers"})
 def two_hot_loss(
     logits: Tensor,
     target: Tensor,
-    locations: Tensor,
+    centers: Tensor,
     *,
     reduction: Reduction = "mean",
     weight: Tensor | None = None,
@@ -215,9 +217,9 @@ def two_hot_loss(
     """Two-Hot cross-entropy (paper §3.1; MuZero's value loss).
 
     Args:
-        logits: ``(*batch, K)`` logits over the atoms.
+        logits: ``(*batch, K)`` logits over the centres.
         target: ``(*batch)`` or ``(*batch, 1)`` targets, clipped into ``[z_0, z_{K-1}]``.
-        locations: ``(K,)`` increasing atoms.
+        centers: ``(K,)`` increasing centres (atoms).
         reduction: As in :func:`hl_gauss_loss`.
         weight: As in :func:`hl_gauss_loss`.
         mask: As in :func:`hl_gauss_loss`.
@@ -237,7 +239,7 @@ def two_hot_loss(
     check_choice("reduction", reduction, REDUCTIONS)
     check_choice("nan_policy", nan_policy, NAN_POLICIES)
     return _cross_entropy.two_hot_loss(
-        logits, target, locations, reduction, weight, mask, nan_policy, validate_args
+        logits, target, centers, reduction, weight, mask, nan_policy, validate_args
     )
 
 
@@ -246,14 +248,15 @@ def two_hot_loss(
 # --------------------------------------------------------------------------------------------
 
 
+@_deprecation.legacy_arguments(renamed={"locations": "centers"})
 def categorical_projection(
     next_probs: Tensor,
     rewards: Tensor,
     discounts: Tensor | float,
     dones: Tensor,
-    locations: Tensor,
+    centers: Tensor,
 ) -> Tensor:
-    """C51's projection of ``r + gamma (1 - done) Z'`` onto the atoms (paper eq. 3.4).
+    """C51's projection of ``r + gamma (1 - done) Z'`` onto the centres (paper eq. 3.4).
 
     Each atom ``z_j`` of the next-state distribution moves to ``Tz_j = r + gamma (1 - d) z_j``
     (clamped to ``[z_0, z_{K-1}]``) and its probability is split between the two atoms around
@@ -269,10 +272,10 @@ def categorical_projection(
             ``gamma ** n``).
         dones: ``(*batch)`` or ``(*batch, 1)`` terminal flags (bool or 0/1 floats); a terminal
             row's target is the projection of a point mass at its reward.
-        locations: ``(K,)`` increasing atoms.
+        centers: ``(K,)`` increasing centres (atoms).
 
     Returns:
-        ``(*batch, K)`` target probabilities on the atoms, with no gradient.
+        ``(*batch, K)`` target probabilities on the centres, with no gradient.
 
     Examples:
         >>> import torch
@@ -281,9 +284,9 @@ def categorical_projection(
         >>> categorical_projection(q, torch.tensor([0.5]), 1.0, torch.tensor([False]), z)
         tensor([[0.0000, 0.5000, 0.5000]])
     """
-    k = locations.numel()
+    k = centers.numel()
     check_bins(next_probs, k, "next_probs")
-    check_support_device(next_probs, locations, "atoms", "next_probs")
+    check_support_device(next_probs, centers, "centers", "next_probs")
     discount_tensor = discounts if isinstance(discounts, Tensor) else None
     check_same_device(
         next_probs, "next_probs", rewards=rewards, discounts=discount_tensor, dones=dones
@@ -301,10 +304,10 @@ def categorical_projection(
         # g is 0-d or of the batch's shape, like r
         if _backend.pick("projection", q.device.type, dtype, q.numel()) == _backend.NATIVE:
             out = native.categorical_projection(
-                q.reshape(-1, k), r.reshape(-1), g.reshape(-1), d.reshape(-1), locations
+                q.reshape(-1, k), r.reshape(-1), g.reshape(-1), d.reshape(-1), centers
             )
             return out.reshape(q.shape)
-        z = locations.to(dtype)
+        z = centers.to(dtype)
         gz = (g * (1.0 - d)).unsqueeze(-1) * z  # (*batch, K)
         r = r.unsqueeze(-1)
         tz = torch.clamp(r + gz, z[0], z[-1])

@@ -8,6 +8,7 @@ from collections.abc import Callable, Sequence
 import torch
 from torch import Tensor, nn
 
+from . import _deprecation
 from . import functional as F
 from .support import SupportModule, validate_support
 
@@ -27,7 +28,7 @@ def _target_distribution(
                 f"{type(loss).__name__} has no 'centers' buffer and 'transform_to_probs' "
                 "method: pass a loss of this package or a 1-D tensor of bin centres"
             )
-        ends = getattr(loss, "support", centers)
+        ends = getattr(loss, "edges", centers)
         return centers, to_probs, float(ends[0]), float(ends[-1])
     centers = validate_support(loss_or_centers, "centers", min_size=2)
     return centers, lambda t: F.two_hot_probs(t, centers), float(centers[0]), float(centers[-1])
@@ -87,7 +88,7 @@ def init_categorical_bias_(
         >>> last = nn.Linear(64, 2 * 51)  # 2 actions x 51 bins
         >>> _ = init_categorical_bias_(last, loss_fn, 10.0)
         >>> logits = last(torch.zeros(1, 64)).view(1, 2, 51)
-        >>> loss_fn.value(logits).detach()
+        >>> loss_fn.value_from_logits(logits).detach()
         tensor([[10.0000, 10.0000]])
     """
     bias = layer.bias if isinstance(layer, nn.Linear) else layer
@@ -142,8 +143,8 @@ class CategoricalHead(SupportModule):
     support's bin centres (HL-Gauss) or atoms (Two-Hot, C51).
 
     Readouts: :meth:`value_from_logits` and :meth:`probs_from_logits` take the logits, like
-    the losses' ``value(logits)``, so they work on the output of an ``nn.Sequential`` that
-    ends in this head; :meth:`value` and :meth:`probs` take the head's input features.
+    the losses' methods of the same names, so they work on the output of an ``nn.Sequential``
+    that ends in this head: ``head.value_from_logits(head(x))``.
 
     At PyTorch's default initialisation the head predicts about the middle of the support
     (the mean of the centres); ``init_value`` starts it at a chosen value instead (see
@@ -159,32 +160,35 @@ class CategoricalHead(SupportModule):
             the bias is set to the log of the two-hot distribution of it on ``centers``.
             :meth:`for_loss` uses the loss's own target distribution instead.
 
+    Every argument after ``centers`` is keyword-only.
+
     Examples:
         >>> import torch
         >>> from hlgauss_torch import HLGaussLoss
         >>> loss_fn = HLGaussLoss(-10.0, 10.0, 51)
         >>> head = CategoricalHead.for_loss(64, loss_fn, n_outputs=4)
         >>> x = torch.randn(8, 64)
-        >>> head(x).shape, head.value(x).shape
+        >>> head(x).shape, head.value_from_logits(head(x)).shape
         (torch.Size([8, 4, 51]), torch.Size([8, 4]))
         >>> model = torch.nn.Sequential(torch.nn.Linear(3, 64), torch.nn.ReLU(), head)
         >>> head.value_from_logits(model(torch.randn(8, 3))).shape
         torch.Size([8, 4])
         >>> start = CategoricalHead.for_loss(64, loss_fn, init_value=2.5)
-        >>> start.value(torch.zeros(1, 64)).detach()
+        >>> start.value_from_logits(start(torch.zeros(1, 64))).detach()
         tensor([2.5000])
     """
 
     centers: Tensor
     _support_buffers = ("centers",)
 
+    @_deprecation.legacy_arguments(positional=3, legacy=("n_outputs", "bias"))
     def __init__(
         self,
         in_features: int,
         centers: Tensor | Sequence[float],
+        *,
         n_outputs: int | None = None,
         bias: bool = True,
-        *,
         init_value: float | Sequence[float] | Tensor | None = None,
     ) -> None:
         super().__init__()
@@ -210,13 +214,14 @@ class CategoricalHead(SupportModule):
         init_categorical_bias_(self.linear, loss_or_centers, value, n_outputs=self.n_outputs)
 
     @classmethod
+    @_deprecation.legacy_arguments(positional=3, legacy=("n_outputs", "bias"))
     def for_loss(
         cls,
         in_features: int,
         loss: nn.Module,
+        *,
         n_outputs: int | None = None,
         bias: bool = True,
-        *,
         init_value: float | Sequence[float] | Tensor | None = None,
     ) -> CategoricalHead:
         """A head on the support of ``loss`` (any loss of this package).
@@ -262,7 +267,7 @@ class CategoricalHead(SupportModule):
         return torch.softmax(logits.to(torch.promote_types(logits.dtype, torch.float32)), -1)
 
     def value_from_logits(self, logits: Tensor) -> Tensor:
-        """Expected value over the bins of this head's logits, as the losses' ``value(logits)``.
+        """Expected value over the bins of this head's logits, as the losses' method of this name.
 
         ``(*batch, n_outputs, K) -> (*batch, n_outputs)`` (or ``(*batch, K) -> (*batch)`` if
         ``n_outputs`` is None), in at least float32.
@@ -271,11 +276,13 @@ class CategoricalHead(SupportModule):
         return F.expected_value(logits, self.centers)
 
     def probs(self, x: Tensor) -> Tensor:
-        """Softmax probabilities from input features ``x``, same shape as :meth:`forward`."""
+        """Deprecated: probabilities from input features; use ``probs_from_logits(head(x))``."""
+        _deprecation.warn("CategoricalHead.probs(x)", "head.probs_from_logits(head(x))")
         return self.probs_from_logits(self(x))
 
     def value(self, x: Tensor) -> Tensor:
-        """Expected value from input features ``x``: ``(*batch, n_outputs)`` (or ``(*batch)``)."""
+        """Deprecated: the value from input features; use ``value_from_logits(head(x))``."""
+        _deprecation.warn("CategoricalHead.value(x)", "head.value_from_logits(head(x))")
         return F.expected_value(self(x), self.centers)
 
     def extra_repr(self) -> str:

@@ -2,18 +2,27 @@
 
 ``loss = HLGaussLoss(min_value, max_value, num_bins)(logits, target)`` replaces
 ``loss = F.mse_loss(pred, target)``: the model outputs ``K`` logits instead of one number, and
-:meth:`HLGaussLoss.value` reads the prediction back out.
+:meth:`HLGaussLoss.value_from_logits` reads the prediction back out.
 
-Every constant (edges, atoms, bin centres) is a registered buffer, so ``.to(device)``,
-``.double()`` and ``state_dict()`` treat it like any parameter; no constructor draws random
-numbers. Computation is in at least float32 whatever the logits' dtype.
+The words are the same on every loss, the projection and :class:`~hlgauss_torch.CategoricalHead`:
+``edges`` are the ``K + 1`` bin edges of HL-Gauss's histogram; ``centers`` are the ``K`` values
+the bins stand for (HL-Gauss's bin centres, Two-Hot's and C51's atoms), the ones the readouts
+``value_from_logits(logits)`` and ``transform_from_probs(probs)`` average over. Two-Hot and
+C51 have no ``edges``: their targets interpolate between neighbouring centres, and no
+formula of theirs uses a bin's boundaries.
 
-The numbers derived from the support (bin widths, HL-Gauss's window, the spacing of a uniform
-support) are kept as Python numbers so that a loss call never reads a device tensor back.
-They are recomputed, together with the bin centres, whenever ``support`` changes: after
-``load_state_dict``, after an in-place edit (``loss.support.mul_(2)``, tracked by the tensor's
-version counter) and after ``loss.support = other``. Edits that bypass the version counter
-(through ``.data`` or a NumPy view) are not seen; assign a new tensor instead.
+Every constant (edges, centres) is a registered buffer, so ``.to(device)``, ``.double()`` and
+``state_dict()`` treat it like any parameter; no constructor draws random numbers.
+Computation is in at least float32 whatever the logits' dtype. State dicts saved under the
+buffers' earlier names (``support``, ``atoms``) load.
+
+The numbers derived from the bins (widths, HL-Gauss's window, the spacing of uniform bins) are
+kept as Python numbers so that a loss call never reads a device tensor back. They are
+recomputed, together with HL-Gauss's centres, whenever the defining buffer (``edges`` for
+HL-Gauss, ``centers`` otherwise) changes: after ``load_state_dict``, after an in-place edit
+(``loss.edges.mul_(2)``, tracked by the tensor's version counter) and after
+``loss.edges = other``. Edits that bypass the version counter (through ``.data`` or a NumPy
+view) are not seen; assign a new tensor instead.
 
 Under ``with torch.device("meta"):`` the losses build their buffers on the meta device (the
 derived numbers come from the constructor's arguments); ``to_empty()`` followed by
@@ -22,15 +31,23 @@ derived numbers come from the constructor's arguments); ``to_empty()`` followed 
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
-from typing import Any
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any, ClassVar
 
 import torch
 from torch import Tensor
 
-from . import _cross_entropy, _targets
+from . import _cross_entropy, _deprecation, _targets
 from . import functional as F
-from ._validation import NAN_POLICIES, OUT_OF_RANGE, REDUCTIONS, check_choice, window_size
+from ._validation import (
+    NAN_POLICIES,
+    OUT_OF_RANGE,
+    REDUCTIONS,
+    check_bins,
+    check_choice,
+    compute_dtype,
+    window_size,
+)
 from .functional import NanPolicy, OutOfRange, Reduction
 from .support import (
     SupportModule,
@@ -47,36 +64,39 @@ __all__ = ["C51Loss", "CategoricalProjection", "HLGaussLoss", "TwoHotLoss"]
 
 SupportLike = Tensor | Sequence[float]
 
+#: what each constructor's explicit bins are: ``(argument, description, fewest entries)``
+_BIN_ARGUMENTS = {"edges": ("edges", "bin edges", 3), "centers": ("centers", "bin centres", 2)}
+
 
 def _resolve_support(
     min_value: float | None,
     max_value: float | None,
     num_bins: int | None,
-    support: SupportLike | None,
+    bins: SupportLike | None,
     make: Callable[[float, float, int], Tensor],
-    kind: str,
+    arg: str,
 ) -> tuple[Tensor, torch.device]:
-    """Builds the uniform support or checks a custom one; returns it and its buffer's device.
+    """Builds uniform bins or checks explicit ones; returns them and their buffer's device.
 
-    The values are built and checked on the CPU (a custom support tensor where it is), so that
-    construction works under ``with torch.device("meta")``; the device returned is the
-    ambient default one, or a custom support tensor's own.
+    ``arg`` names the constructor argument that passes explicit bins (``"edges"`` or
+    ``"centers"``). The values are built and checked on the CPU (an explicit tensor where it
+    is), so that construction works under ``with torch.device("meta")``; the device returned
+    is the ambient default one, or an explicit tensor's own.
     """
+    arg, kind, min_size = _BIN_ARGUMENTS[arg]
     device = torch.empty(()).device  # honours `with torch.device(...)` and set_default_device
     with torch.device("cpu"):
-        if support is not None:
+        if bins is not None:
             if num_bins is not None or min_value is not None or max_value is not None:
                 raise ValueError(
-                    f"pass either min_value, max_value and num_bins or support={kind}, not both"
+                    f"pass either min_value, max_value and num_bins or {arg}= ({kind}), not both"
                 )
-            if isinstance(support, Tensor):
-                device = support.device
-            min_size = 3 if kind == "bin edges" else 2
-            return validate_support(support, "support", min_size=min_size), device
+            if isinstance(bins, Tensor):
+                device = bins.device
+            return validate_support(bins, arg, min_size=min_size), device
         if min_value is None or max_value is None or num_bins is None:
             raise ValueError(
-                f"min_value, max_value and num_bins are required (or support= a 1-D tensor of "
-                f"{kind})"
+                f"min_value, max_value and num_bins are required (or {arg}= a 1-D tensor of {kind})"
             )
         check_range(min_value, max_value, num_bins)
         out = make(float(min_value), float(max_value), int(num_bins))
@@ -93,13 +113,13 @@ def _refresh_after_load(module: _CategoricalLoss, incompatible_keys: Any) -> Non
     module._refresh()
 
 
-def _host_values(support: Tensor) -> Tensor:
-    """``support`` as float64 on the CPU (one device read), checked to be usable."""
-    values = support.detach().to("cpu", torch.float64)
+def _host_values(bins: Tensor, name: str) -> Tensor:
+    """``bins`` as float64 on the CPU (one device read), checked to be usable."""
+    values = bins.detach().to("cpu", torch.float64)
     widths = values[1:] - values[:-1]
     if not (bool(torch.isfinite(values).all()) and bool((widths > 0).all())):
         raise ValueError(
-            "support must be finite and strictly increasing; it was changed (in place, by "
+            f"{name} must be finite and strictly increasing; it was changed (in place, by "
             "assignment, or left uninitialised by to_empty() without a load_state_dict())"
         )
     return values
@@ -143,17 +163,19 @@ def _check_extra_state(module: _CategoricalLoss, state: Any, required: tuple[str
 
 
 class _CategoricalLoss(SupportModule):
-    """Shared readout, buffers and validation for the categorical losses.
+    """Shared readouts, buffers and validation for the categorical losses.
 
-    Python numbers derived from ``support`` (its ends, and what subclasses add in
-    :meth:`_derive`) are cached and tied to the buffer they came from and its version counter:
-    :meth:`_fresh` recomputes them, and the bin centres, when the support was replaced or
-    edited in place. Device moves keep them; ``load_state_dict`` recomputes them.
+    ``_support_name`` names the buffer that defines the bins (``"edges"`` for HL-Gauss,
+    ``"centers"`` for Two-Hot and C51). Python numbers derived from it (its ends, and what
+    subclasses add in :meth:`_derive`) are cached and tied to the buffer they came from and its
+    version counter: :meth:`_fresh` recomputes them, and HL-Gauss's centres, when that buffer
+    was replaced or edited in place. Device moves keep them; ``load_state_dict`` recomputes
+    them.
     """
 
-    support: Tensor
     centers: Tensor
-    _support_buffers = ("support", "centers")
+    _support_name = "centers"
+    _support_buffers: tuple[str, ...] = ("centers",)
     _kind = ""
 
     def __init__(self, reduction: Reduction) -> None:
@@ -174,53 +196,63 @@ class _CategoricalLoss(SupportModule):
         check_choice("reduction", value, REDUCTIONS)
         self._reduction: Reduction = value
 
-    def _register(self, support: Tensor, centers: Tensor, device: torch.device) -> None:
-        """Derives the cached numbers from ``support`` (on the CPU), then registers the buffers."""
-        self._derive(_host_values(support), support.dtype)
-        self.register_buffer("support", support.to(device))
-        self.register_buffer("centers", centers.to(device))
+    def _bins(self) -> Tensor:
+        """The buffer that defines the bins (``edges`` or ``centers``)."""
+        bins: Tensor = getattr(self, self._support_name)
+        return bins
+
+    def _register(self, bins: Tensor, device: torch.device) -> None:
+        """Derives the cached numbers from ``bins`` (on the CPU), then registers the buffers."""
+        self._derive(_host_values(bins, self._support_name), bins.dtype)
+        self.register_buffer(self._support_name, bins.to(device))
+        centers = self._centers_of(bins)
+        if centers is not None:
+            self.register_buffer("centers", centers.to(device))
         self._mark_fresh()
 
     def _derive(self, values: Tensor, dtype: torch.dtype) -> None:
-        """Sets the cached numbers from the support's float64 CPU ``values``."""
+        """Sets the cached numbers from the bins' float64 CPU ``values``."""
         self._lo, self._hi = float(values[0]), float(values[-1])
 
-    def _centers_of(self, support: Tensor) -> Tensor:
-        """The readout values the support implies (the atoms themselves; bin centres for edges)."""
-        return support.detach().clone()
+    def _centers_of(self, bins: Tensor) -> Tensor | None:
+        """The centres that ``bins`` imply, or None when ``bins`` are the centres."""
+        return None
 
     def _mark_fresh(self) -> None:
-        self._cached_support = self.support
-        self._cached_version = self.support._version
+        bins = self._bins()
+        self._cached_support = bins
+        self._cached_version = bins._version
 
     def _refresh(self) -> None:
-        """Recomputes the cached numbers from ``support`` (after ``load_state_dict``)."""
-        if self.support.device.type == "meta":  # no values to read: keep the numbers
+        """Recomputes the cached numbers from the bins (after ``load_state_dict``)."""
+        bins = self._bins()
+        if bins.device.type == "meta":  # no values to read: keep the numbers
             return
-        self._derive(_host_values(self.support), self.support.dtype)
+        self._derive(_host_values(bins, self._support_name), bins.dtype)
         self._mark_fresh()
 
     def _fresh(self) -> Tensor:
-        """``support``, after recomputing the cache and the centres if it changed since.
+        """The bins, after recomputing the cache and the centres if they changed since.
 
         Skipped while ``torch.compile`` traces (the compiled code holds the numbers it saw).
         """
-        support = self.support
+        bins = self._bins()
         if torch.compiler.is_compiling() or (
-            support is self._cached_support and support._version == self._cached_version
+            bins is self._cached_support and bins._version == self._cached_version
         ):
-            return support
+            return bins
         self._refresh()
-        centers = self._centers_of(support)
-        with torch.no_grad():
-            if self.centers.shape == centers.shape:
-                self.centers.copy_(centers.to(self.centers.dtype))
-            else:
-                self.centers = centers
-        return support
+        centers = self._centers_of(bins)
+        if centers is not None:
+            with torch.no_grad():
+                if self.centers.shape == centers.shape:
+                    self.centers.copy_(centers.to(self.centers.dtype))
+                else:
+                    self.centers = centers
+        return bins
 
     def _apply(self, fn: Any, recurse: bool = True) -> Any:
-        old = self._buffers.get("support")
+        old = self._buffers.get(self._support_name)
         was_fresh = (
             old is not None
             and old is self._cached_support
@@ -228,11 +260,11 @@ class _CategoricalLoss(SupportModule):
             and old.device.type != "meta"
         )
         out = super()._apply(fn, recurse)
-        new = self._buffers.get("support")
+        new = self._buffers.get(self._support_name)
         if was_fresh and new is not None and old is not None:
             if new.dtype != old.dtype:  # the values may round: derive them from the old buffer
                 coarser = max(old.dtype, new.dtype, key=lambda d: torch.finfo(d).eps)
-                self._derive(_host_values(old.to(new.dtype)), coarser)
+                self._derive(_host_values(old.to(new.dtype), self._support_name), coarser)
             self._mark_fresh()
         return out
 
@@ -278,14 +310,25 @@ class _CategoricalLoss(SupportModule):
         self._fresh()
         return F.probs_to_value(probs, self.centers)
 
-    def value(self, logits: Tensor) -> Tensor:
+    def value_from_logits(self, logits: Tensor) -> Tensor:
         """Predicted value ``sum_i softmax(logits)_i c_i``: ``(*batch, K) -> (*batch)``."""
         self._fresh()
         return F.expected_value(logits, self.centers)
 
+    def probs_from_logits(self, logits: Tensor) -> Tensor:
+        """Predicted probabilities ``softmax(logits)`` in at least float32: ``(*batch, K)``."""
+        check_bins(logits, self.num_bins)
+        return torch.softmax(logits.to(compute_dtype(logits.dtype)), -1)
+
+    def value(self, logits: Tensor) -> Tensor:
+        """Deprecated spelling of :meth:`value_from_logits`."""
+        _deprecation.warn(f"{type(self).__name__}.value(logits)", "value_from_logits(logits)")
+        return self.value_from_logits(logits)
+
     def out_of_support_fraction(self, target: Tensor) -> Tensor:
         """Fraction of ``target`` outside the support, a 0-d tensor (no device sync)."""
-        return F.out_of_support_fraction(target, self.support[0], self.support[-1])
+        bins = self._bins()
+        return F.out_of_support_fraction(target, bins[0], bins[-1])
 
 
 class HLGaussLoss(_CategoricalLoss):
@@ -304,16 +347,25 @@ class HLGaussLoss(_CategoricalLoss):
         sigma_ratio: ``sigma / bin_width`` when ``sigma`` is not given (default 0.75, the
             paper's Table 4; mass on about 6 bins). For custom edges the mean width is used.
         reduction: ``"mean"`` (default), ``"sum"`` or ``"none"``.
-        support: Instead of the three range arguments, ``(K + 1,)`` strictly increasing edges.
+        edges: Instead of the three range arguments, ``(K + 1,)`` strictly increasing edges.
         out_of_range: ``"clip"`` (default): targets outside the support are clipped to its
             ends. ``"truncate"``: the paper's listing (Gaussian renormalised over the support),
             computed without its NaN.
         nan_policy: ``"raise"`` (default) or ``"ignore"`` (NaN targets are masked out).
         validate_args: ``False`` skips the NaN check, which costs one device sync per call.
 
+    Every argument after ``num_bins`` is keyword-only.
+
+    Attributes:
+        edges: ``(K + 1,)`` bin edges (a buffer).
+        centers: ``(K,)`` bin centres ``(e_i + e_{i+1}) / 2``, where the readouts put each
+            bin's value (a buffer, recomputed from ``edges``).
+
     Raises:
         ValueError: For a ``sigma`` (or ``sigma * bin_width``) that is not finite or is below
             :data:`~hlgauss_torch.support.SIGMA_MIN_RATIO` of the smallest bin width.
+        TypeError: For a string where ``sigma`` goes (a reduction is passed as
+            ``reduction=``).
 
     Shape:
         - logits: ``(*batch, K)``; target: ``(*batch)`` or ``(*batch, 1)``.
@@ -335,25 +387,36 @@ class HLGaussLoss(_CategoricalLoss):
         >>> logits = torch.randn(32, 51, requires_grad=True)
         >>> loss = loss_fn(logits, torch.randn(32))
         >>> loss.backward()
-        >>> loss_fn.value(logits).shape
+        >>> loss_fn.value_from_logits(logits).shape
         torch.Size([32])
         >>> y = torch.tensor([1.5])
         >>> torch.allclose(loss_fn.transform_from_probs(loss_fn.transform_to_probs(y)), y)
         True
     """
 
+    edges: Tensor
+    _support_name = "edges"
+    _support_buffers = ("edges", "centers")
+    _renamed_buffers: ClassVar[Mapping[str, str]] = {"support": "edges"}
     _kind = "hl_gauss"
+    support = _deprecation.Alias("edges")
 
+    @_deprecation.legacy_arguments(
+        positional=4,
+        legacy=("sigma", "sigma_ratio", "reduction"),
+        renamed={"support": "edges"},
+        refuse_strings={"sigma": "reduction"},
+    )
     def __init__(
         self,
         min_value: float | None = None,
         max_value: float | None = None,
         num_bins: int | None = None,
+        *,
         sigma: float | None = None,
         sigma_ratio: float = 0.75,
         reduction: Reduction = "mean",
-        *,
-        support: SupportLike | None = None,
+        edges: SupportLike | None = None,
         out_of_range: OutOfRange = "clip",
         nan_policy: NanPolicy = "raise",
         validate_args: bool = True,
@@ -361,10 +424,10 @@ class HLGaussLoss(_CategoricalLoss):
         super().__init__(reduction)
         check_choice("out_of_range", out_of_range, OUT_OF_RANGE)
         check_choice("nan_policy", nan_policy, NAN_POLICIES)
-        edges, device = _resolve_support(
-            min_value, max_value, num_bins, support, uniform_edges, "bin edges"
+        bins, device = _resolve_support(
+            min_value, max_value, num_bins, edges, uniform_edges, "edges"
         )
-        values = _host_values(edges)
+        values = _host_values(bins, "edges")
         mean_width = float(values[-1] - values[0]) / (values.numel() - 1)
         min_width = float((values[1:] - values[:-1]).min())
         if sigma is None:
@@ -376,7 +439,7 @@ class HLGaussLoss(_CategoricalLoss):
         self.out_of_range: OutOfRange = out_of_range
         self.nan_policy: NanPolicy = nan_policy
         self.validate_args = validate_args
-        self._register(edges, bin_centers(edges), device)
+        self._register(bins, device)
 
     def _derive(self, values: Tensor, dtype: torch.dtype) -> None:
         """Ends, smallest width, window size and uniform spacing from the edges and sigma."""
@@ -387,8 +450,8 @@ class HLGaussLoss(_CategoricalLoss):
         # uniform edges (to rounding) take the arithmetic bin lookup
         self._uniform = _uniform_spacing(values, dtype)
 
-    def _centers_of(self, support: Tensor) -> Tensor:
-        return bin_centers(support.detach())
+    def _centers_of(self, bins: Tensor) -> Tensor:
+        return bin_centers(bins.detach())
 
     def get_extra_state(self) -> dict[str, Any]:
         """``sigma``, the loss's kind and whether the edges are uniform, for ``state_dict``."""
@@ -416,11 +479,11 @@ class HLGaussLoss(_CategoricalLoss):
 
         See :func:`hlgauss_torch.functional.hl_gauss_loss` for ``weight`` and ``mask``.
         """
-        support = self._fresh()
+        edges = self._fresh()
         return _cross_entropy.hl_gauss_loss(
             logits,
             target,
-            support,
+            edges,
             self.sigma,
             self.reduction,
             weight,
@@ -435,9 +498,9 @@ class HLGaussLoss(_CategoricalLoss):
 
     def transform_to_probs(self, target: Tensor) -> Tensor:
         """HL-Gauss target distribution ``(*batch) -> (*batch, K)`` (paper Appendix A)."""
-        support = self._fresh()
+        edges = self._fresh()
         return _targets.hl_gauss_probs(
-            target, support, self.sigma, self.out_of_range, self._min_width
+            target, edges, self.sigma, self.out_of_range, self._min_width
         )
 
     def extra_repr(self) -> str:
@@ -452,16 +515,23 @@ class HLGaussLoss(_CategoricalLoss):
 class TwoHotLoss(_CategoricalLoss):
     """Two-Hot cross-entropy (paper §3.1; Schrittwieser et al. 2020, MuZero).
 
-    ``K`` atoms ``z = linspace(min_value, max_value, K)``; a target between ``z_i`` and
-    ``z_{i+1}`` puts ``(z_{i+1} - y) / dz`` on ``z_i`` and ``(y - z_i) / dz`` on ``z_{i+1}``,
-    so the distribution's mean is exactly ``y`` for every target in ``[min_value, max_value]``.
-    Targets outside are clipped to the nearest end.
+    ``K`` centres (atoms) ``z = linspace(min_value, max_value, K)``; a target between ``z_i``
+    and ``z_{i+1}`` puts ``(z_{i+1} - y) / dz`` on ``z_i`` and ``(y - z_i) / dz`` on
+    ``z_{i+1}``, so the distribution's mean is exactly ``y`` for every target in
+    ``[min_value, max_value]``. Targets outside are clipped to the nearest end.
 
     Args:
-        min_value, max_value, num_bins: The atoms' range and count (``K >= 2``).
+        min_value, max_value, num_bins: The centres' range and count (``K >= 2``).
         reduction: ``"mean"`` (default), ``"sum"`` or ``"none"``.
-        support: Instead of the range, ``(K,)`` strictly increasing atoms.
+        centers: Instead of the range, ``(K,)`` strictly increasing centres.
         nan_policy, validate_args: As in :class:`HLGaussLoss`.
+
+    Every argument after ``num_bins`` is keyword-only.
+
+    Attributes:
+        centers: ``(K,)`` centres, the atoms the targets and readouts use (a buffer). There
+            are no ``edges``: the target interpolates between neighbouring centres, and no
+            bin boundary enters the maths.
 
     Examples:
         >>> import torch
@@ -470,35 +540,40 @@ class TwoHotLoss(_CategoricalLoss):
         tensor([42.4200])
     """
 
+    _renamed_buffers: ClassVar[Mapping[str, str]] = {"support": "centers"}
     _kind = "two_hot"
+    support = _deprecation.Alias("centers")
 
+    @_deprecation.legacy_arguments(
+        positional=4, legacy=("reduction",), renamed={"support": "centers"}
+    )
     def __init__(
         self,
         min_value: float | None = None,
         max_value: float | None = None,
         num_bins: int | None = None,
-        reduction: Reduction = "mean",
         *,
-        support: SupportLike | None = None,
+        reduction: Reduction = "mean",
+        centers: SupportLike | None = None,
         nan_policy: NanPolicy = "raise",
         validate_args: bool = True,
     ) -> None:
         super().__init__(reduction)
         check_choice("nan_policy", nan_policy, NAN_POLICIES)
-        atoms, device = _resolve_support(
-            min_value, max_value, num_bins, support, uniform_locations, "atoms"
+        bins, device = _resolve_support(
+            min_value, max_value, num_bins, centers, uniform_locations, "centers"
         )
         self.nan_policy: NanPolicy = nan_policy
         self.validate_args = validate_args
-        self._register(atoms, atoms.clone(), device)
+        self._register(bins, device)
 
     def _derive(self, values: Tensor, dtype: torch.dtype) -> None:
-        """Ends and uniform spacing (uniform atoms, to rounding, take the fast path)."""
+        """Ends and uniform spacing (uniform centres, to rounding, take the fast path)."""
         super()._derive(values, dtype)
         self._uniform = _uniform_spacing(values, dtype)
 
     def get_extra_state(self) -> dict[str, Any]:
-        """The loss's kind and whether the atoms are uniform, saved in ``state_dict``."""
+        """The loss's kind and whether the centres are uniform, saved in ``state_dict``."""
         return {"uniform": self._uniform is not None, "kind": self._kind}
 
     def set_extra_state(self, state: dict[str, Any]) -> None:
@@ -513,11 +588,11 @@ class TwoHotLoss(_CategoricalLoss):
         mask: Tensor | None = None,
     ) -> Tensor:
         """Cross-entropy of ``logits (*batch, K)`` against the Two-Hot targets of ``target``."""
-        support = self._fresh()
+        centers = self._fresh()
         return _cross_entropy.two_hot_loss(
             logits,
             target,
-            support,
+            centers,
             self.reduction,
             weight,
             mask,
@@ -528,7 +603,7 @@ class TwoHotLoss(_CategoricalLoss):
 
     def transform_to_probs(self, target: Tensor) -> Tensor:
         """Two-Hot distribution ``(*batch) -> (*batch, K)``."""
-        return F.two_hot_probs(target, self.support)
+        return F.two_hot_probs(target, self.centers)
 
     def extra_repr(self) -> str:
         """The constructor arguments shown by ``repr``."""
@@ -542,8 +617,14 @@ class CategoricalProjection(SupportModule):
     """C51's categorical projection of the distributional Bellman target (paper §3.2, eq. 3.4).
 
     Args:
-        min_value, max_value, num_bins: Atoms ``linspace(min_value, max_value, K)``.
-        support: Instead of the range, ``(K,)`` strictly increasing atoms.
+        min_value, max_value, num_bins: Centres (atoms) ``linspace(min_value, max_value, K)``.
+        centers: Instead of the range, ``(K,)`` strictly increasing centres.
+
+    Every argument after ``num_bins`` is keyword-only.
+
+    Attributes:
+        centers: ``(K,)`` centres (atoms) the distributions live on (a buffer); no ``edges``,
+            as for :class:`C51Loss`.
 
     Shape:
         ``forward(next_probs (*batch, K), rewards (*batch), discounts float | (*batch),
@@ -558,40 +639,43 @@ class CategoricalProjection(SupportModule):
         True
     """
 
-    atoms: Tensor
-    _support_buffers = ("atoms",)
+    centers: Tensor
+    _support_buffers = ("centers",)
+    _renamed_buffers: ClassVar[Mapping[str, str]] = {"atoms": "centers"}
+    atoms = _deprecation.Alias("centers")
 
+    @_deprecation.legacy_arguments(renamed={"support": "centers"})
     def __init__(
         self,
         min_value: float | None = None,
         max_value: float | None = None,
         num_bins: int | None = None,
         *,
-        support: SupportLike | None = None,
+        centers: SupportLike | None = None,
     ) -> None:
         super().__init__()
-        atoms, device = _resolve_support(
-            min_value, max_value, num_bins, support, uniform_locations, "atoms"
+        bins, device = _resolve_support(
+            min_value, max_value, num_bins, centers, uniform_locations, "centers"
         )
-        self.register_buffer("atoms", atoms.to(device))
+        self.register_buffer("centers", bins.to(device))
 
     @property
     def num_bins(self) -> int:
-        """Number of atoms ``K``."""
-        return int(self.atoms.numel())
+        """Number of centres ``K``."""
+        return int(self.centers.numel())
 
     def forward(
         self, next_probs: Tensor, rewards: Tensor, discounts: Tensor | float, dones: Tensor
     ) -> Tensor:
-        """Projects ``rewards + discounts * (1 - dones) * Z'`` onto the atoms."""
-        return F.categorical_projection(next_probs, rewards, discounts, dones, self.atoms)
+        """Projects ``rewards + discounts * (1 - dones) * Z'`` onto the centres."""
+        return F.categorical_projection(next_probs, rewards, discounts, dones, self.centers)
 
     def extra_repr(self) -> str:
         """The constructor arguments shown by ``repr``."""
         return (
-            f"min_value={float(self.atoms[0]):g}, max_value={float(self.atoms[-1]):g}, "
+            f"min_value={float(self.centers[0]):g}, max_value={float(self.centers[-1]):g}, "
             f"num_bins={self.num_bins}"
-            if self.atoms.device.type != "meta"
+            if self.centers.device.type != "meta"
             else f"num_bins={self.num_bins}, device='meta'"
         )
 
@@ -603,9 +687,15 @@ class C51Loss(_CategoricalLoss):
     network's next-state probabilities, then call the loss with it.
 
     Args:
-        min_value, max_value, num_bins: Atoms ``linspace(min_value, max_value, K)``.
+        min_value, max_value, num_bins: Centres (atoms) ``linspace(min_value, max_value, K)``.
         reduction: ``"mean"`` (default), ``"sum"`` or ``"none"``.
-        support: Instead of the range, ``(K,)`` strictly increasing atoms.
+        centers: Instead of the range, ``(K,)`` strictly increasing centres.
+
+    Every argument after ``num_bins`` is keyword-only.
+
+    Attributes:
+        centers: ``(K,)`` centres (atoms) of the distributions (a buffer). There are no
+            ``edges``: the projection interpolates between neighbouring centres.
 
     Shape:
         ``forward(logits (*batch, K), target_probs (*batch, K))``.
@@ -618,20 +708,26 @@ class C51Loss(_CategoricalLoss):
         >>> loss = loss_fn(torch.randn(4, 51, requires_grad=True), target)
     """
 
+    _renamed_buffers: ClassVar[Mapping[str, str]] = {"support": "centers"}
+    support = _deprecation.Alias("centers")
+
+    @_deprecation.legacy_arguments(
+        positional=4, legacy=("reduction",), renamed={"support": "centers"}
+    )
     def __init__(
         self,
         min_value: float | None = None,
         max_value: float | None = None,
         num_bins: int | None = None,
-        reduction: Reduction = "mean",
         *,
-        support: SupportLike | None = None,
+        reduction: Reduction = "mean",
+        centers: SupportLike | None = None,
     ) -> None:
         super().__init__(reduction)
-        atoms, device = _resolve_support(
-            min_value, max_value, num_bins, support, uniform_locations, "atoms"
+        bins, device = _resolve_support(
+            min_value, max_value, num_bins, centers, uniform_locations, "centers"
         )
-        self._register(atoms, atoms.clone(), device)
+        self._register(bins, device)
 
     def forward(
         self,
@@ -649,11 +745,11 @@ class C51Loss(_CategoricalLoss):
         self, next_probs: Tensor, rewards: Tensor, discounts: Tensor | float, dones: Tensor
     ) -> Tensor:
         """C51 target distribution; see :func:`hlgauss_torch.functional.categorical_projection`."""
-        return F.categorical_projection(next_probs, rewards, discounts, dones, self.support)
+        return F.categorical_projection(next_probs, rewards, discounts, dones, self.centers)
 
     def transform_to_probs(self, target: Tensor) -> Tensor:
-        """Projection of a point mass at ``target`` onto the atoms (= Two-Hot): ``(*batch, K)``."""
-        return F.two_hot_probs(target, self.support)
+        """Projection of a point mass at ``target`` onto the centres (Two-Hot): ``(*batch, K)``."""
+        return F.two_hot_probs(target, self.centers)
 
     def extra_repr(self) -> str:
         """The constructor arguments shown by ``repr``."""

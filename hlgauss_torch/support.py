@@ -1,11 +1,13 @@
 """Bin geometry: uniform and custom supports, and helpers to choose a range.
 
-Two kinds of support appear in the paper (Farebrother et al. 2024, §3):
+The support is the range ``[min_value, max_value]`` a categorical prediction covers. Its bins
+appear in the paper (Farebrother et al. 2024, §3) in two forms, named the same way on every
+loss, head and projection:
 
-* **edges** ``e_0 < ... < e_K`` of K histogram bins (HL-Gauss, §3.1), with bin centres
-  ``(e_i + e_{i+1}) / 2`` used for the readout;
-* **locations** (atoms) ``z_0 < ... < z_{K-1}`` (Two-Hot §3.1 and C51 §3.2), where the
-  readout is ``sum_i p_i z_i``.
+* **edges** ``e_0 < ... < e_K`` of K histogram bins (HL-Gauss, §3.1), whose **centers**
+  ``(e_i + e_{i+1}) / 2`` are used for the readout;
+* **centers** ``z_0 < ... < z_{K-1}`` alone, the atoms of Two-Hot (§3.1) and C51 (§3.2),
+  where the readout is ``sum_i p_i z_i`` (:func:`uniform_locations` builds uniform ones).
 
 All tensors here are 1-D; the losses keep them as buffers.
 """
@@ -14,8 +16,8 @@ from __future__ import annotations
 
 import math
 import numbers
-from collections.abc import Sequence
-from typing import Any
+from collections.abc import Mapping, Sequence
+from typing import Any, ClassVar
 
 import torch
 from torch import Tensor
@@ -317,7 +319,8 @@ def padded_range(
 class SupportModule(torch.nn.Module):
     """A module whose support buffers keep at least float32 under ``.half()`` and friends.
 
-    The base of the losses, the head and the SB3 policies (not part of the public API).
+    The base of the losses, the head and the SB3 policies (not part of the public API). It
+    also loads state dicts saved under the earlier names of its buffers (``_renamed_buffers``).
 
     ``model.half()`` or ``model.to(torch.bfloat16)`` casts every floating-point buffer. For a
     support that would round the bin edges, centres or atoms (bfloat16 keeps 3 significant
@@ -328,6 +331,25 @@ class SupportModule(torch.nn.Module):
     """
 
     _support_buffers: tuple[str, ...] = ()
+    #: ``{old: new}`` buffer names: a state dict saved under an old name loads into the new one
+    _renamed_buffers: ClassVar[Mapping[str, str]] = {}
+
+    def _load_from_state_dict(
+        self,
+        state_dict: dict[str, Any],
+        prefix: str,
+        local_metadata: dict[str, Any],
+        strict: bool,
+        missing_keys: list[str],
+        unexpected_keys: list[str],
+        error_msgs: list[str],
+    ) -> None:
+        for old, new in self._renamed_buffers.items():
+            if prefix + old in state_dict:  # the old name holds the values that were used
+                state_dict[prefix + new] = state_dict.pop(prefix + old)
+        super()._load_from_state_dict(
+            state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
+        )
 
     def _apply(self, fn: Any, recurse: bool = True) -> Any:
         kept = {n: self._buffers[n] for n in self._support_buffers if n in self._buffers}

@@ -244,7 +244,7 @@ def test_traced_readouts_and_losses_match_eager(rows: int) -> None:
     q = torch.softmax(torch.randn(rows, K, generator=g), -1)
     r, d = torch.randn(rows, generator=g), torch.zeros(rows, dtype=torch.bool)
     fns: dict[str, Callable[[Tensor], Tensor]] = {
-        "value": lambda t: hl.value(t),
+        "value": lambda t: hl.value_from_logits(t),
         "transform_from_probs": lambda t: hl.transform_from_probs(t.softmax(-1)),
         "expected_value": lambda t: F.expected_value(t, hl.centers),
         "entropy": F.categorical_entropy,

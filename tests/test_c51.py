@@ -61,7 +61,7 @@ def test_matches_loop_reference_on_awkward_supports(lo: float, hi: float, k: int
     q, r, gamma, dones = _inputs(48, k, 1, scale=(hi - lo) / 3)
     r[:4] = torch.tensor([hi, lo, 1e9, -1e9])  # the clamped ends
     got = proj(q, r, gamma, dones).double().numpy()
-    ref = _rows_ref(c51_bracket_ref, q, r, gamma, dones, proj.atoms.double().tolist())
+    ref = _rows_ref(c51_bracket_ref, q, r, gamma, dones, proj.centers.double().tolist())
     np.testing.assert_allclose(got, ref, rtol=0, atol=5e-6)
 
 
@@ -85,7 +85,7 @@ def test_golden_values() -> None:
 @pytest.mark.parametrize(("lo", "hi", "k"), [*AWKWARD, (-8.0, 8.0, 33)])
 def test_mass_conserved_in_corner_cases(lo: float, hi: float, k: int) -> None:
     proj = CategoricalProjection(lo, hi, k)
-    z = proj.atoms
+    z = proj.centers
     b = 7
     q = torch.softmax(torch.randn(b, k), -1)
     cases = {
@@ -138,7 +138,7 @@ def test_property_projection_is_a_distribution(
     assert out.shape == (b, k)
     assert (out >= 0).all() and (out.sum(-1) - 1).abs().max().item() <= 1e-5
     ref = _rows_ref(
-        c51_bracket_ref, q, r, torch.full((b,), gamma), d.float(), proj.atoms.double().tolist()
+        c51_bracket_ref, q, r, torch.full((b,), gamma), d.float(), proj.centers.double().tolist()
     )
     # float32 holds gamma * z_j to half an ulp of |z|, which moves the split between two atoms
     # by that much relative to their spacing (1.5e-5 for atoms near -257 spaced 1 apart)
@@ -179,7 +179,7 @@ def torchrl_projection(
 @pytest.mark.parametrize(("lo", "hi", "k"), [(-64.7, 483.3, 115), (-1.0, 50.0, 255)])
 def test_regression_never_writes_outside_its_row(lo: float, hi: float, k: int) -> None:
     proj = CategoricalProjection(lo, hi, k)
-    z = proj.atoms
+    z = proj.centers
     q = torch.zeros(3, k)
     q[:, -1] = 1.0  # all mass on the top atom, which projects onto the clamped top end
     r = torch.tensor([0.0, 0.0, 0.0])

@@ -63,12 +63,15 @@ CASES: dict[str, tuple[Callable[[], nn.Module], Call]] = {
         lambda: TwoHotLoss(0.0, 100.0, K),
         lambda m, d: m(_logits(4096, d), torch.rand(4096, device=d)),
     ),
-    "hl_gauss_value": (lambda: HLGaussLoss(0.0, 100.0, K), lambda m, d: m.value(_logits(8, d))),
+    "hl_gauss_value": (
+        lambda: HLGaussLoss(0.0, 100.0, K),
+        lambda m, d: m.value_from_logits(_logits(8, d)),
+    ),
     "two_hot_value_no_grad_large": (
         lambda: TwoHotLoss(0.0, 100.0, K),
-        lambda m, d: _no_grad(lambda: m.value(_logits(256, d, 2))),
+        lambda m, d: _no_grad(lambda: m.value_from_logits(_logits(256, d, 2))),
     ),
-    "c51_value": (lambda: C51Loss(0.0, 100.0, K), lambda m, d: m.value(_logits(8, d))),
+    "c51_value": (lambda: C51Loss(0.0, 100.0, K), lambda m, d: m.value_from_logits(_logits(8, d))),
     "hl_gauss_transform_to_probs": (
         lambda: HLGaussLoss(0.0, 100.0, K),
         lambda m, d: m.transform_to_probs(torch.rand(8, device=d)),

@@ -338,7 +338,7 @@ def _inputs(case: Case, module: Any, samples: int = 0) -> Inputs:
         dones = torch.rand(batch, generator=g) < 0.2
         with _backend(case):
             probs = module.project(q, r, gamma, dones)
-        z = module.support.double()
+        z = module.centers.double()
         gamma64 = gamma.double() if isinstance(gamma, Tensor) else gamma
         probs64 = _ref_c51_projection(q.double(), r.double(), gamma64, dones, z)
         _close(probs, probs64, TOL[str(given).split(".")[1]], "C51 projection")
@@ -391,7 +391,7 @@ def _ref_atoms(module: Any) -> Tensor:
 
 def _ref_hl_gauss(y: Tensor, module: Any, out_of_range: str) -> Tensor:
     """``p_i = Phi((e_{i+1} - y) / sigma) - Phi((e_i - y) / sigma)``, renormalised."""
-    e = module.support.double()
+    e = module.edges.double()
     if out_of_range == "clip":
         y = y.clamp(e[0], e[-1])
     cdf = torch.special.ndtr((e - y.unsqueeze(-1)) / module.sigma)
@@ -495,7 +495,7 @@ def _library_forward(case: Case, module: Any, inp: Inputs) -> Callable[..., Tens
                 **kwargs,
             )
         if case.family == "value":
-            return module.value(view)  # type: ignore[no-any-return]
+            return module.value_from_logits(view)  # type: ignore[no-any-return]
         if case.family == "from_probs":
             return module.transform_from_probs(torch.softmax(view, -1))  # type: ignore[no-any-return]
         return F.categorical_entropy(view)

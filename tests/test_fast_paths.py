@@ -35,15 +35,15 @@ def _losses() -> list[tuple[str, torch.nn.Module]]:
     return [
         ("hl_uniform", HLGaussLoss(-10.0, 10.0, 51)),
         ("hl_wide_sigma", HLGaussLoss(-10.0, 10.0, 51, sigma_ratio=4.0)),
-        ("hl_custom", HLGaussLoss(support=edges, sigma=0.7)),
+        ("hl_custom", HLGaussLoss(edges=edges, sigma=0.7)),
         ("hl_truncate", HLGaussLoss(-10.0, 10.0, 51, out_of_range="truncate")),
         ("two_hot_uniform", TwoHotLoss(-10.0, 10.0, 51)),
-        ("two_hot_custom", TwoHotLoss(support=edges[1:])),
+        ("two_hot_custom", TwoHotLoss(centers=edges[1:])),
     ]
 
 
 def _reference_probs(name: str, loss: torch.nn.Module, y: torch.Tensor) -> torch.Tensor:
-    support = loss.support.double().tolist()
+    support = (loss.edges if name.startswith("hl") else loss.centers).double().tolist()
     if name.startswith("hl"):
         mode = "truncate" if "truncate" in name else "clip"
         rows = [hl_gauss_ref(v, support, loss.sigma, mode) for v in y.tolist()]

@@ -45,7 +45,9 @@ def test_readout_forward_mode_tangent() -> None:
     logits = torch.randn(4096, K, dtype=torch.float64)  # the native readout's size
     direction = torch.randn_like(logits)
     with torch.no_grad(), fwAD.dual_level():
-        tangent = fwAD.unpack_dual(loss_fn.value(fwAD.make_dual(logits, direction))).tangent
+        tangent = fwAD.unpack_dual(
+            loss_fn.value_from_logits(fwAD.make_dual(logits, direction))
+        ).tangent
     p = torch.softmax(logits, -1)
     c = loss_fn.centers.double()
     expected = ((p * direction).sum(-1, keepdim=True) * -p + p * direction) @ c

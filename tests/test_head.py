@@ -16,7 +16,7 @@ LO, HI, K = 0.0, 100.0, 51
 
 
 @pytest.mark.parametrize("n_outputs", [None, 1, 3])
-def test_readouts_from_a_sequentials_logits_match_the_feature_readouts(
+def test_readouts_from_a_sequentials_logits_match_the_losses_readouts(
     n_outputs: int | None,
 ) -> None:
     torch.manual_seed(0)
@@ -28,12 +28,11 @@ def test_readouts_from_a_sequentials_logits_match_the_feature_readouts(
     logits = model(x)
     value = head.value_from_logits(logits)
     assert value.shape == logits.shape[:-1]
-    torch.testing.assert_close(value, head.value(body(x)))
-    torch.testing.assert_close(value, loss_fn.value(logits))  # the losses' value(logits)
+    torch.testing.assert_close(value, loss_fn.value_from_logits(logits))
     probs = head.probs_from_logits(logits)
-    torch.testing.assert_close(probs, head.probs(body(x)))
+    torch.testing.assert_close(probs, loss_fn.probs_from_logits(logits))
     torch.testing.assert_close(probs.sum(-1), torch.ones(logits.shape[:-1]))
-    value.sum().backward()  # differentiable, as value(x) is
+    value.sum().backward()  # differentiable
     assert head.linear.weight.grad is not None
 
 
@@ -68,7 +67,7 @@ VALUES = [50.0, 10.0, 37.3, 0.0, 0.5, 1.7, 98.9, 99.99, 100.0]
 
 
 def _start(head_logits: torch.Tensor, loss: nn.Module) -> torch.Tensor:
-    return loss.value(head_logits).detach().double()  # type: ignore[operator]
+    return loss.value_from_logits(head_logits).detach().double()  # type: ignore[operator]
 
 
 @pytest.mark.parametrize("loss_name", list(LOSSES))
@@ -118,20 +117,28 @@ def test_the_head_starts_at_init_value() -> None:
     loss = HLGaussLoss(LO, HI, K)
     x = torch.zeros(2, 32)
     head = CategoricalHead.for_loss(32, loss, n_outputs=3, init_value=20.0)  # HL-Gauss target
-    torch.testing.assert_close(head.value(x), torch.full((2, 3), 20.0), rtol=0, atol=1e-3)
+    torch.testing.assert_close(
+        head.value_from_logits(head(x)), torch.full((2, 3), 20.0), rtol=0, atol=1e-3
+    )
     per_action = CategoricalHead.for_loss(32, loss, n_outputs=3, init_value=[10.0, 20.0, 30.0])
-    torch.testing.assert_close(per_action.value(x)[0], torch.tensor([10.0, 20.0, 30.0]))
+    torch.testing.assert_close(
+        per_action.value_from_logits(per_action(x))[0], torch.tensor([10.0, 20.0, 30.0])
+    )
     on_centers = CategoricalHead(32, loss.centers, init_value=33.3)  # two-hot on the centres
-    torch.testing.assert_close(on_centers.value(x), torch.full((2,), 33.3), rtol=0, atol=1e-3)
+    torch.testing.assert_close(
+        on_centers.value_from_logits(on_centers(x)), torch.full((2,), 33.3), rtol=0, atol=1e-3
+    )
     # weights as PyTorch initialises them: the prediction moves with W x, by under a bin
     features = torch.relu(torch.randn(256, 32, generator=torch.Generator().manual_seed(0)))
-    assert float((head.value(features).detach() - 20.0).abs().mean()) < (HI - LO) / K
+    assert (
+        float((head.value_from_logits(head(features)).detach() - 20.0).abs().mean()) < (HI - LO) / K
+    )
 
 
 def test_by_default_a_head_starts_near_the_middle_of_the_support() -> None:
     torch.manual_seed(0)
     head = CategoricalHead.for_loss(64, HLGaussLoss(LO, HI, K), n_outputs=2)
-    start = head.value(torch.relu(torch.randn(128, 64))).detach()
+    start = head.value_from_logits(head(torch.relu(torch.randn(128, 64)))).detach()
     assert float((start - 50.0).abs().max()) < 10.0  # where an MSE head starts near 0
 
 

@@ -33,7 +33,7 @@ def _probs(loss: HLGaussLoss, y: float) -> np.ndarray:
 @pytest.mark.parametrize(("lo", "hi", "k"), SUPPORTS)
 def test_probs_match_reference_inside_support(lo: float, hi: float, k: int) -> None:
     loss = HLGaussLoss(lo, hi, k)
-    edges = loss.support.double().tolist()
+    edges = loss.edges.double().tolist()
     ys = np.linspace(lo, hi, 41, dtype=np.float32).tolist()
     for y in ys:
         p = _probs(loss, y)
@@ -46,7 +46,7 @@ def test_probs_match_reference_inside_support(lo: float, hi: float, k: int) -> N
 @pytest.mark.parametrize(("lo", "hi", "k"), SUPPORTS)
 def test_probs_for_targets_on_every_edge(lo: float, hi: float, k: int) -> None:
     loss = HLGaussLoss(lo, hi, k)
-    edges = loss.support
+    edges = loss.edges
     on_edges = torch.cat([edges[:: max(1, k // 40)], edges[-1:]])  # every edge up to 40 bins
     p = loss.transform_to_probs(on_edges).double().numpy()
     for y, row in zip(on_edges.double().tolist(), p):
@@ -73,7 +73,7 @@ def test_probs_far_outside_are_a_distribution(
     assert torch.isfinite(p).all()
     assert (p >= 0).all()
     assert (p.sum(-1) - 1).abs().max().item() <= 1e-6
-    edges = loss.support.double().tolist()
+    edges = loss.edges.double().tolist()
     for y, row in zip(ys, p.double().numpy()):
         y32 = float(np.float32(y))
         ref = hl_gauss_ref(y32, edges, loss.sigma, out_of_range)
@@ -145,7 +145,7 @@ def test_property_probs_shape_and_dtype(dtype: torch.dtype, shape: list[int]) ->
 
 def test_custom_edges_match_reference() -> None:
     edges = [-3.0, -1.0, -0.5, 0.0, 0.1, 0.2, 1.0, 4.0]
-    loss = HLGaussLoss(support=edges, sigma=0.3)
+    loss = HLGaussLoss(edges=edges, sigma=0.3)
     assert loss.num_bins == 7
     torch.testing.assert_close(
         loss.centers, torch.tensor(edges[:-1]) / 2 + torch.tensor(edges[1:]) / 2
@@ -165,7 +165,7 @@ def test_default_sigma_is_three_quarters_of_a_bin() -> None:
     assert HLGaussLoss(0.0, 1.0, 10, sigma=0.2).sigma == 0.2
     assert HLGaussLoss(0.0, 1.0, 10, sigma_ratio=2.0).sigma == pytest.approx(0.2)
     # uniform edges are linspace(min, max, K + 1), the paper's listing
-    torch.testing.assert_close(loss.support, torch.linspace(-10.0, 10.0, 52))
+    torch.testing.assert_close(loss.edges, torch.linspace(-10.0, 10.0, 52))
 
 
 # ------------------------------------------------------------------------------------------
@@ -181,7 +181,7 @@ def test_loss_matches_reference(shape: tuple[int, ...]) -> None:
     target = torch.randn(shape) * 5  # some inside, some outside
     got = loss_fn(logits, target)
     assert got.shape == shape
-    edges = loss_fn.support.tolist()
+    edges = loss_fn.edges.tolist()
     p = np.stack([hl_gauss_ref(y, edges, loss_fn.sigma) for y in target.reshape(-1).tolist()])
     ref = cross_entropy_ref(logits.reshape(-1, 33).numpy(), p).reshape(shape)
     np.testing.assert_allclose(got.double().numpy(), ref, rtol=2e-6, atol=2e-5)
@@ -193,7 +193,7 @@ def test_logit_gradient_is_softmax_minus_p() -> None:
     logits = (torch.randn(6, 4, 33) * 2).requires_grad_()
     target = torch.randn(6, 4) * 3
     loss_fn(logits, target).backward()
-    edges = loss_fn.support.tolist()
+    edges = loss_fn.edges.tolist()
     p = np.stack([hl_gauss_ref(y, edges, loss_fn.sigma) for y in target.reshape(-1).tolist()])
     ref = softmax_ref(logits.detach().reshape(-1, 33).numpy()) - p
     np.testing.assert_allclose(logits.grad.reshape(-1, 33).double().numpy(), ref, atol=2e-6)
@@ -242,10 +242,10 @@ def test_window_gives_the_dense_loss() -> None:
 def test_functional_matches_module() -> None:
     loss_fn = HLGaussLoss(-4.0, 4.0, 21)
     logits, target = torch.randn(5, 21), torch.randn(5)
-    f = F.hl_gauss_loss(logits, target, loss_fn.support, loss_fn.sigma)
+    f = F.hl_gauss_loss(logits, target, loss_fn.edges, loss_fn.sigma)
     torch.testing.assert_close(loss_fn(logits, target), f)
     torch.testing.assert_close(
-        loss_fn.transform_to_probs(target), F.hl_gauss_probs(target, loss_fn.support, loss_fn.sigma)
+        loss_fn.transform_to_probs(target), F.hl_gauss_probs(target, loss_fn.edges, loss_fn.sigma)
     )
 
 
@@ -259,7 +259,7 @@ def test_nan_target_raises_by_default() -> None:
     with pytest.raises(ValueError, match="NaN"):
         loss_fn(torch.zeros(3, 5), torch.tensor([0.0, math.nan, 1.0]))
     with pytest.raises(ValueError, match="nan_policy"):
-        F.hl_gauss_loss(torch.zeros(1, 5), torch.tensor([math.nan]), loss_fn.support, 0.3)
+        F.hl_gauss_loss(torch.zeros(1, 5), torch.tensor([math.nan]), loss_fn.edges, 0.3)
 
 
 def test_nan_policy_ignore_masks_those_elements() -> None:
@@ -314,7 +314,7 @@ def test_readout_recovers_target_five_sigma_inside(lo: float, hi: float, k: int)
     back = loss.transform_from_probs(loss.transform_to_probs(y))
     assert (back - y).abs().max().item() <= 1e-4
     # and through the logits: value(log p) is the same readout
-    back2 = loss.value(torch.log(loss.transform_to_probs(y)))
+    back2 = loss.value_from_logits(torch.log(loss.transform_to_probs(y)))
     assert (back2 - y).abs().max().item() <= 1e-4
 
 

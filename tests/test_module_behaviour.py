@@ -39,7 +39,7 @@ def _target_for(loss: torch.nn.Module, batch: tuple[int, ...], seed: int = 0) ->
 @pytest.mark.parametrize("loss", _losses(), ids=lambda m: type(m).__name__)
 def test_constants_are_buffers(loss: torch.nn.Module) -> None:
     buffers = dict(loss.named_buffers())
-    assert {"support", "centers"} <= set(buffers)
+    assert "centers" in buffers and ("edges" in buffers) == isinstance(loss, HLGaussLoss)
     assert list(loss.parameters()) == []
     d = copy.deepcopy(loss).double()
     assert all(b.dtype == torch.float64 for b in d.buffers())
@@ -68,10 +68,10 @@ def test_narrow_casts_keep_the_support_exact(module: torch.nn.Module, cast: torc
     assert all(p.dtype == cast for p in narrow.parameters())  # a head's weights do get cast
 
 
-def test_projection_atoms_are_a_buffer() -> None:
+def test_projection_centers_are_a_buffer() -> None:
     proj = CategoricalProjection(-5.0, 5.0, K)
-    assert "atoms" in dict(proj.named_buffers())
-    assert proj.double().atoms.dtype == torch.float64
+    assert "centers" in dict(proj.named_buffers())
+    assert proj.double().centers.dtype == torch.float64
 
 
 @pytest.mark.parametrize("loss", _losses(), ids=lambda m: type(m).__name__)
@@ -89,14 +89,14 @@ def test_state_dict_round_trip(loss: torch.nn.Module) -> None:
     # and inside a model
     model = torch.nn.ModuleDict({"head": CategoricalHead.for_loss(3, loss), "loss": loss})
     sd = model.state_dict()
-    assert "loss.support" in sd and "head.centers" in sd
+    assert "loss.centers" in sd and "head.centers" in sd
 
 
 def test_constructors_do_not_touch_the_global_rng() -> None:
     torch.manual_seed(123)
     state = torch.get_rng_state()
     HLGaussLoss(-5.0, 5.0, K)
-    HLGaussLoss(support=[0.0, 1.0, 2.0, 4.0], sigma=0.3, out_of_range="truncate")
+    HLGaussLoss(edges=[0.0, 1.0, 2.0, 4.0], sigma=0.3, out_of_range="truncate")
     TwoHotLoss(-5.0, 5.0, K)
     C51Loss(-5.0, 5.0, K)
     CategoricalProjection(-5.0, 5.0, K)
@@ -120,7 +120,7 @@ def test_double_module_computes_in_float64() -> None:
     target = torch.tensor([0.1, -2.0, 4.5], dtype=torch.float64)
     out = loss(logits, target)
     assert out.dtype == torch.float64
-    edges = loss.support.tolist()
+    edges = loss.edges.tolist()
     ref = cross_entropy_ref(
         logits.numpy(), np.stack([hl_gauss_ref(y, edges, loss.sigma) for y in target.tolist()])
     ).mean()
@@ -134,7 +134,7 @@ def test_half_module_still_works() -> None:
         t = _target_for(loss, (4,))
         out = h(logits, t.half())
         assert out.dtype == torch.float32 and torch.isfinite(out)
-        assert h.value(logits).dtype == torch.float32
+        assert h.value_from_logits(logits).dtype == torch.float32
         # the same loss as the float32 module on the same (rounded) inputs
         torch.testing.assert_close(out, loss(logits.float(), t.half().float()))
 
@@ -234,7 +234,7 @@ def test_low_precision_logits_give_a_float32_loss(cls, dtype) -> None:  # type: 
     torch.testing.assert_close(out, ref, rtol=0, atol=0)
     out.backward()
     assert logits.grad.dtype == dtype and torch.isfinite(logits.grad).all()
-    assert loss_fn.value(logits).dtype == torch.float32
+    assert loss_fn.value_from_logits(logits).dtype == torch.float32
 
 
 @pytest.mark.parametrize("cls", [HLGaussLoss, TwoHotLoss, C51Loss])
@@ -248,7 +248,7 @@ def test_autocast(cls) -> None:  # type: ignore[no-untyped-def]
         logits = lin(x)
         assert logits.dtype == torch.bfloat16
         out = loss_fn(logits, t)
-        val = loss_fn.value(logits)
+        val = loss_fn.value_from_logits(logits)
     assert out.dtype == torch.float32 and val.dtype == torch.float32
     torch.testing.assert_close(out, loss_fn(logits.float(), t), rtol=0, atol=0)
     out.backward()
@@ -293,7 +293,7 @@ def test_sb3_column_layout(cls) -> None:  # type: ignore[no-untyped-def]
     torch.testing.assert_close(none(logits, t.unsqueeze(-1)), none(logits, t))
     assert none.transform_to_probs(t).shape == (5, K)
     assert none.transform_from_probs(none.transform_to_probs(t)).shape == (5,)
-    assert none.value(logits).shape == (5,)
+    assert none.value_from_logits(logits).shape == (5,)
 
 
 @pytest.mark.parametrize("cls", [HLGaussLoss, TwoHotLoss])
@@ -317,7 +317,7 @@ def test_shape_mismatch_raises_with_both_shapes(cls) -> None:  # type: ignore[no
     with pytest.raises(ValueError, match=f"{K} bins"):
         loss.transform_from_probs(torch.zeros(4, K - 1))
     with pytest.raises(ValueError, match=f"{K} bins"):
-        loss.value(torch.zeros(4, K - 1))
+        loss.value_from_logits(torch.zeros(4, K - 1))
 
 
 def test_diagnostics_are_tensors() -> None:
@@ -339,7 +339,7 @@ def test_load_state_dict_of_another_support_refreshes_the_cache(kind: str) -> No
         saved = HLGaussLoss(0.0, 100.0, K, sigma=9.0)
     else:
         edges = torch.cat([torch.linspace(-5.0, 0.0, K), torch.tensor([7.0])])
-        saved = HLGaussLoss(support=edges, sigma=0.2)
+        saved = HLGaussLoss(edges=edges, sigma=0.2)
     fresh = HLGaussLoss(-5.0, 5.0, K)
     fresh.load_state_dict(saved.state_dict())
     assert fresh.sigma == saved.sigma and fresh._window == saved._window
@@ -350,7 +350,7 @@ def test_load_state_dict_of_another_support_refreshes_the_cache(kind: str) -> No
     torch.testing.assert_close(
         fresh.transform_to_probs(target), saved.transform_to_probs(target), rtol=0, atol=0
     )
-    two_hot, other = TwoHotLoss(0.0, 100.0, K), TwoHotLoss(support=torch.linspace(-1.0, 1.0, K))
+    two_hot, other = TwoHotLoss(0.0, 100.0, K), TwoHotLoss(centers=torch.linspace(-1.0, 1.0, K))
     other.load_state_dict(two_hot.state_dict())
     torch.testing.assert_close(other(logits, target), two_hot(logits, target), rtol=0, atol=0)
 

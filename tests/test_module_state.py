@@ -69,7 +69,7 @@ def test_narrowest_accepted_sigma_gives_finite_losses_and_distributions(
 ) -> None:
     loss_fn = HLGaussLoss(-5.0, 5.0, K, sigma=SIGMA_MIN_RATIO * WIDTH, out_of_range=out_of_range)
     logits, target = _inputs()
-    edges = loss_fn.support
+    edges = loss_fn.edges
     target = torch.cat([target, edges[3:5], torch.tensor([-1e30, 1e30, -6.0, 7.0])])
     logits = torch.cat([logits, torch.randn(6, K)]).to(dtype).requires_grad_()
     out = loss_fn(logits, target.to(dtype))
@@ -81,9 +81,9 @@ def test_narrowest_accepted_sigma_gives_finite_losses_and_distributions(
 
 def test_custom_edges_check_sigma_against_the_smallest_bin() -> None:
     edges = torch.tensor([0.0, 1e-3, 1.0, 2.0])
-    HLGaussLoss(support=edges, sigma=2e-9)
+    HLGaussLoss(edges=edges, sigma=2e-9)
     with pytest.raises(ValueError, match=r"bins 0\.001 wide"):
-        HLGaussLoss(support=edges, sigma=2e-10)
+        HLGaussLoss(edges=edges, sigma=2e-10)
 
 
 # ------------------------------------------------------------------------------------------
@@ -100,18 +100,17 @@ def test_support_edited_in_place_is_used_as_edited(kind: str) -> None:
         edited, fresh = TwoHotLoss(-5.0, 5.0, K), TwoHotLoss(-10.0, 10.0, K)
     logits, target = _inputs()
     edited(logits, target)  # the cache is built
-    edited.support.mul_(2.0)
+    bins = edited.edges if kind == "hl_gauss" else edited.centers
+    bins.mul_(2.0)
     torch.testing.assert_close(edited(logits, target), fresh(logits, target))
     torch.testing.assert_close(edited.centers, fresh.centers)
-    torch.testing.assert_close(edited.value(logits), fresh.value(logits))
+    torch.testing.assert_close(edited.value_from_logits(logits), fresh.value_from_logits(logits))
     assert (edited.min_value, edited.max_value) == (-10.0, 10.0)
     # a non-uniform edit leaves the arithmetic (uniform) lookup
     with torch.no_grad():
-        edited.support[-1] += 30.0
-    custom = copy.deepcopy(edited.support)
-    ref = (
-        HLGaussLoss(support=custom, sigma=0.3) if kind == "hl_gauss" else TwoHotLoss(support=custom)
-    )
+        bins[-1] += 30.0
+    custom = copy.deepcopy(bins)
+    ref = HLGaussLoss(edges=custom, sigma=0.3) if kind == "hl_gauss" else TwoHotLoss(centers=custom)
     out = edited(logits, target)
     assert edited._uniform is None and torch.isfinite(out)
     torch.testing.assert_close(out, ref(logits, target))
@@ -121,7 +120,7 @@ def test_support_replaced_by_assignment_is_used() -> None:
     loss_fn = HLGaussLoss(-5.0, 5.0, K, sigma=0.3)
     logits, target = _inputs()
     loss_fn(logits, target)
-    loss_fn.support = uniform_edges(-10.0, 10.0, K)
+    loss_fn.edges = uniform_edges(-10.0, 10.0, K)
     ref = HLGaussLoss(-10.0, 10.0, K, sigma=0.3)
     torch.testing.assert_close(loss_fn(logits, target), ref(logits, target))
     torch.testing.assert_close(loss_fn.transform_to_probs(target), ref.transform_to_probs(target))
@@ -130,8 +129,8 @@ def test_support_replaced_by_assignment_is_used() -> None:
 def test_support_edited_into_an_invalid_one_raises() -> None:
     loss_fn = TwoHotLoss(-5.0, 5.0, K)
     with torch.no_grad():
-        loss_fn.support[3] = math.nan
-    with pytest.raises(ValueError, match="support must be finite and strictly increasing"):
+        loss_fn.centers[3] = math.nan
+    with pytest.raises(ValueError, match="centers must be finite and strictly increasing"):
         loss_fn(*_inputs())
 
 
@@ -186,7 +185,7 @@ def test_non_strict_load_without_extra_state_keeps_sigma_and_reports_it_missing(
     assert result.missing_keys == ["0._extra_state"]
     # a loss without extra state reports only its buffers
     result = C51Loss(0.0, 1.0, K).load_state_dict({}, strict=False)
-    assert sorted(result.missing_keys) == ["centers", "support"]
+    assert result.missing_keys == ["centers"]
 
 
 # ------------------------------------------------------------------------------------------
@@ -198,7 +197,7 @@ def test_losses_build_under_the_meta_device_and_load_afterwards() -> None:
     with torch.device("meta"):
         losses = [
             HLGaussLoss(-5.0, 5.0, K),
-            HLGaussLoss(support=[0.0, 1.0, 3.0]),
+            HLGaussLoss(edges=[0.0, 1.0, 3.0]),
             TwoHotLoss(-5.0, 5.0, K),
             C51Loss(-5.0, 5.0, K),
             CategoricalProjection(-5.0, 5.0, K),

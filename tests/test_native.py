@@ -711,7 +711,7 @@ def test_row_target_window_limit_is_checked() -> None:
             logits, y, "hl_gauss", edges, None, None, 1.0, False, sigma=0.5, window=301
         )
     # the loss itself takes the window-edges path for such windows, with the same result
-    wide = HLGaussLoss(support=edges, sigma=0.5)
+    wide = HLGaussLoss(edges=edges, sigma=0.5)
     assert wide._window > native.MAX_ROW_WINDOW
     out = wide(logits, y)
     previous = native.set_enabled(False)

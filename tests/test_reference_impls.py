@@ -55,7 +55,7 @@ def paper() -> PaperHLGaussLoss:
 
 def test_same_support_and_centres(paper: PaperHLGaussLoss) -> None:
     ours = HLGaussLoss(LO, HI, K)
-    torch.testing.assert_close(ours.support, paper.support, rtol=0, atol=1e-6)
+    torch.testing.assert_close(ours.edges, paper.support, rtol=0, atol=1e-6)
     assert ours.sigma == pytest.approx(SIGMA)
     p = torch.softmax(torch.randn(7, K), -1)
     torch.testing.assert_close(ours.transform_from_probs(p), paper.transform_from_probs(p))
@@ -143,7 +143,7 @@ def _lucidrains():  # type: ignore[no-untyped-def]
 
 def test_hl_gauss_pytorch_matches_inside_the_support() -> None:
     theirs = _lucidrains()
-    torch.testing.assert_close(theirs.support, HLGaussLoss(LO, HI, K).support, rtol=0, atol=1e-6)
+    torch.testing.assert_close(theirs.support, HLGaussLoss(LO, HI, K).edges, rtol=0, atol=1e-6)
     y = torch.linspace(LO, HI, 1001)
     for mode in ("clip", "truncate"):
         ours = HLGaussLoss(LO, HI, K, out_of_range=mode)

@@ -47,7 +47,8 @@ def test_constructor_type_and_argument_errors(cls) -> None:  # type: ignore[no-u
     with pytest.raises(ValueError, match="required"):
         cls(0.0, 1.0)
     with pytest.raises(ValueError, match="not both"):
-        cls(0.0, 1.0, 3, support=[0.0, 0.5, 1.0, 2.0])
+        bins = "edges" if cls is HLGaussLoss else "centers"
+        cls(0.0, 1.0, 3, **{bins: [0.0, 0.5, 1.0, 2.0]})
     with pytest.raises(ValueError, match="too narrow"):
         cls(8192.0, 8192.001, 3)  # float32 cannot hold distinct values there
 
@@ -79,16 +80,16 @@ def test_reduction_validation() -> None:
 )
 def test_custom_support_validation(support, match) -> None:  # type: ignore[no-untyped-def]
     with pytest.raises(ValueError, match=match):
-        HLGaussLoss(support=support)
+        HLGaussLoss(edges=support)
     with pytest.raises(ValueError, match=match):
         validate_support(support)
 
 
 def test_custom_support_is_copied() -> None:
     edges = torch.tensor([0.0, 1.0, 3.0, 6.0])
-    loss = HLGaussLoss(support=edges)
+    loss = HLGaussLoss(edges=edges)
     edges[0] = -100.0
-    assert loss.support[0] == 0.0
+    assert loss.edges[0] == 0.0
     assert loss.sigma == pytest.approx(0.75 * 2.0)  # mean width for custom edges
     torch.testing.assert_close(loss.centers, torch.tensor([0.5, 2.0, 4.5]))
 
@@ -101,7 +102,7 @@ def test_uniform_geometry() -> None:
     e = uniform_edges(-64.7, 483.3, 115)
     assert e[0].item() == torch.tensor(-64.7).item() and e[-1].item() == torch.tensor(483.3).item()
     assert TwoHotLoss(-10.0, 10.0, 51).num_bins == 51
-    assert HLGaussLoss(-10.0, 10.0, 51).support.numel() == 52
+    assert HLGaussLoss(-10.0, 10.0, 51).edges.numel() == 52
     loss = HLGaussLoss(-10.0, 10.0, 51)
     assert (loss.min_value, loss.max_value) == (-10.0, 10.0)
 
@@ -149,21 +150,23 @@ def test_head_shapes_and_readout(loss_cls) -> None:  # type: ignore[no-untyped-d
     x = torch.randn(2, 7, 16)
     logits = head(x)
     assert logits.shape == (2, 7, 3, 21)
-    torch.testing.assert_close(head.value(x), loss.value(logits))
+    torch.testing.assert_close(head.value_from_logits(head(x)), loss.value_from_logits(logits))
     manual = (torch.softmax(logits.double(), -1) * loss.centers.double()).sum(-1)
-    torch.testing.assert_close(head.value(x).double(), manual, rtol=1e-6, atol=1e-6)
-    probs = head.probs(x)
+    torch.testing.assert_close(
+        head.value_from_logits(logits).double(), manual, rtol=1e-6, atol=1e-6
+    )
+    probs = head.probs_from_logits(logits)
     assert probs.shape == logits.shape
     torch.testing.assert_close(probs.sum(-1), torch.ones(2, 7, 3))
     flat = CategoricalHead.for_loss(16, loss)
-    assert flat(x).shape == (2, 7, 21) and flat.value(x).shape == (2, 7)
+    assert flat(x).shape == (2, 7, 21) and flat.value_from_logits(flat(x)).shape == (2, 7)
     # the loss accepts the head's output directly
     assert loss_cls is C51Loss or torch.isfinite(loss(logits, torch.randn(2, 7, 3)))
 
 
 def test_head_gradient_flows_and_buffers() -> None:
     head = CategoricalHead(4, torch.linspace(0, 1, 5), n_outputs=2)
-    v = head.value(torch.randn(3, 4))
+    v = head.value_from_logits(head(torch.randn(3, 4)))
     v.sum().backward()
     assert head.linear.weight.grad is not None and head.linear.weight.grad.abs().sum() > 0
     assert "centers" in dict(head.named_buffers())
@@ -182,9 +185,9 @@ def test_head_errors() -> None:
 
 def test_two_atom_custom_support_is_allowed_for_atoms_only() -> None:
     # Two atoms are a valid Two-Hot / C51 support (as num_bins=2 is); two edges are one bin.
-    loss = TwoHotLoss(support=[0.0, 1.0])
+    loss = TwoHotLoss(centers=[0.0, 1.0])
     p = loss.transform_to_probs(torch.tensor([0.25]))
     torch.testing.assert_close(p, torch.tensor([[0.75, 0.25]]))
-    assert CategoricalProjection(support=[0.0, 1.0]).num_bins == 2
+    assert CategoricalProjection(centers=[0.0, 1.0]).num_bins == 2
     with pytest.raises(ValueError, match="at least 3"):
-        HLGaussLoss(support=[0.0, 1.0])
+        HLGaussLoss(edges=[0.0, 1.0])

@@ -34,7 +34,7 @@ def _mean_tol(lo: float, hi: float) -> float:
 @pytest.mark.parametrize(("lo", "hi", "k"), SUPPORTS)
 def test_probs_match_loop_reference(lo: float, hi: float, k: int) -> None:
     loss = TwoHotLoss(lo, hi, k)
-    atoms = loss.support.double().tolist()
+    atoms = loss.centers.double().tolist()
     ys = [
         *np.linspace(lo, hi, 97, dtype=np.float32).tolist(),
         *atoms,
@@ -78,7 +78,7 @@ def test_property_mean_exact_for_every_in_range_target(
             TwoHotLoss(lo, hi, k)
         return
     loss = TwoHotLoss(lo, hi, k)
-    z = loss.support
+    z = loss.centers
     y = torch.clamp(z[0] + torch.tensor(u) * (z[-1] - z[0]), z[0], z[-1])
     p = loss.transform_to_probs(y)
     assert (p >= 0).all() and ((p.sum(-1) - 1).abs() <= 1e-6).all()
@@ -88,7 +88,7 @@ def test_property_mean_exact_for_every_in_range_target(
 
 def test_on_atoms_the_target_is_exactly_one_hot() -> None:
     loss = TwoHotLoss(-10.0, 10.0, 51)
-    p = loss.transform_to_probs(loss.support)
+    p = loss.transform_to_probs(loss.centers)
     torch.testing.assert_close(p, torch.eye(51), rtol=0, atol=0)
 
 
@@ -103,7 +103,7 @@ def test_golden_values() -> None:
 
 def test_custom_atoms() -> None:
     atoms = [-5.0, -1.0, 0.0, 0.5, 3.0, 10.0]
-    loss = TwoHotLoss(support=atoms)
+    loss = TwoHotLoss(centers=atoms)
     for y in [-7.0, -5.0, -2.0, 0.25, 0.5, 2.0, 9.9, 10.0, 11.0]:
         row = loss.transform_to_probs(torch.tensor([y]))[0].double().numpy()
         np.testing.assert_allclose(row, two_hot_ref(y, atoms), atol=1e-7)
@@ -166,7 +166,7 @@ def test_regression_no_wraparound_at_the_top_edge(lo: float, hi: float, k: int) 
     p = loss.transform_to_probs(top)
     assert (p[:, 0] == 0).all()
     assert (p[:, -1] == 1).all()
-    assert (loss.transform_from_probs(p) == loss.support[-1]).all()
+    assert (loss.transform_from_probs(p) == loss.centers[-1]).all()
     # and the bottom edge is one-hot on bin 0
     bottom = loss.transform_to_probs(torch.tensor([lo, lo - 1.0, -math.inf]))
     assert (bottom[:, 0] == 1).all()
@@ -185,7 +185,7 @@ def test_loss_matches_reference(shape: tuple[int, ...]) -> None:
     target = torch.randn(shape) * 4
     got = loss_fn(logits, target)
     assert got.shape == shape
-    atoms = loss_fn.support.tolist()
+    atoms = loss_fn.centers.tolist()
     p = np.stack([two_hot_ref(y, atoms) for y in target.reshape(-1).tolist()])
     ref = cross_entropy_ref(logits.reshape(-1, 13).numpy(), p).reshape(shape)
     np.testing.assert_allclose(got.double().numpy(), ref, rtol=2e-6, atol=1e-5)
@@ -197,7 +197,7 @@ def test_logit_gradient_is_softmax_minus_p_and_gradcheck() -> None:
     logits = torch.randn(5, 2, 13, requires_grad=True)
     target = torch.randn(5, 2) * 2
     loss_fn(logits, target).backward()
-    atoms = loss_fn.support.tolist()
+    atoms = loss_fn.centers.tolist()
     p = np.stack([two_hot_ref(y, atoms) for y in target.reshape(-1).tolist()])
     ref = softmax_ref(logits.detach().reshape(-1, 13).numpy()) - p
     np.testing.assert_allclose(logits.grad.reshape(-1, 13).double().numpy(), ref, atol=2e-6)
@@ -213,7 +213,7 @@ def test_loss_target_is_exact_at_every_position(lo: float, hi: float, k: int) ->
     between, far from the support's origin too (the split must come from the atoms, not from
     (y - z_0) / spacing, whose rounding grows with the position)."""
     loss_fn = TwoHotLoss(lo, hi, k, reduction="sum")
-    z = loss_fn.support
+    z = loss_fn.centers
     inf = torch.tensor(math.inf)
     y = torch.cat(
         [z, z.nextafter(-inf), z.nextafter(inf), lo + (hi - lo) * torch.rand(200), z + 0.5]
