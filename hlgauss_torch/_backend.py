@@ -17,6 +17,7 @@ import torch
 
 from . import native
 from ._autograd import forward_ad_active, functorch_active, plain_ops
+from .native import _threads, set_enabled
 
 #: Every size at which a call changes implementation or thread count, by name: logits per
 #: call (rows x bins), except ``MAX_ROW_WINDOW`` (bins in an HL-Gauss row window).
@@ -145,16 +146,28 @@ _FORCED: dict[str, dict[str, int]] = {
 
 
 @contextlib.contextmanager
-def force(layout: str) -> Iterator[None]:
-    """Forces a layout at every size (tests, benchmarks).
+def force(
+    layout: str = "default", *, native: bool | None = None, threads: str | None = None
+) -> Iterator[None]:
+    """Forces an implementation for the calls inside it (tests, benchmarks).
 
-    ``"dense"``, ``"window"``, ``"native_edges"`` or ``"default"``; whether the kernels run at
-    all is :func:`hlgauss_torch.native.set_enabled`'s switch. Usable as a decorator.
+    Args:
+        layout: ``"dense"``, ``"window"``, ``"native_edges"`` or ``"default"``: the layout at
+            every size (from :data:`THRESHOLDS` overrides).
+        native: ``True`` / ``False`` turns the kernels on / off
+            (:func:`hlgauss_torch.native.set_enabled`); ``None`` leaves the switch as it is.
+        threads: ``"openmp"`` or ``"pthreads"``: how the kernels split rows over threads (the
+            kernels must be loaded); ``None`` leaves it as it is.
+
+    Everything is restored on exit. Usable as a decorator.
     """
     overrides = _FORCED[layout]
     saved = {name: THRESHOLDS[name] for name in overrides}
-    THRESHOLDS.update(overrides)
-    try:
+    with contextlib.ExitStack() as restore:
+        THRESHOLDS.update(overrides)
+        restore.callback(THRESHOLDS.update, saved)
+        if native is not None:
+            restore.callback(set_enabled, set_enabled(native))
+        if threads is not None:
+            restore.callback(_threads.set_mode, _threads.set_mode(threads))
         yield
-    finally:
-        THRESHOLDS.update(saved)

@@ -8,7 +8,7 @@ from collections.abc import Iterator
 import pytest
 import torch
 
-from hlgauss_torch import native
+from hlgauss_torch import _backend, native
 
 BACKENDS = ("native", "torch")
 
@@ -39,9 +39,8 @@ def _apply_loss_backend(request: pytest.FixtureRequest) -> Iterator[None]:
     backend = "native"
     if "loss_backend" in request.fixturenames:
         backend = request.getfixturevalue("loss_backend")
-    previous = native.set_enabled(backend == "native")
-    yield
-    native.set_enabled(previous)
+    with _backend.force(native=backend == "native"):
+        yield
 
 
 @pytest.fixture(autouse=True)

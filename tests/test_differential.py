@@ -23,7 +23,7 @@ import dataclasses
 import math
 import random
 import warnings
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from typing import Any
 
 import pytest
@@ -32,8 +32,7 @@ from torch import Tensor
 
 from hlgauss_torch import C51Loss, HLGaussLoss, TwoHotLoss, native
 from hlgauss_torch import functional as F
-from hlgauss_torch._backend import THRESHOLDS
-from hlgauss_torch.native import _threads
+from hlgauss_torch._backend import THRESHOLDS, force
 
 SEED = 20261217
 LO, HI = -5.0, 5.0
@@ -463,18 +462,11 @@ def _ref_forward(case: Case, inp: Inputs, module: Any, view: Tensor, weight: Any
 # --------------------------------------------------------------------------------------------
 
 
-@contextlib.contextmanager
-def _backend(case: Case) -> Iterator[None]:
-    previous = native.set_enabled(case.backend == "native")
-    threads = None
-    if case.backend == "native" and case.threads != native.info()["threads"]:
-        threads = _threads.set_mode(case.threads)
-    try:
-        yield
-    finally:
-        if threads is not None:
-            _threads.set_mode(threads)
-        native.set_enabled(previous)
+def _backend(case: Case) -> contextlib.AbstractContextManager[None]:
+    """The case's backend, and its thread mode where it differs from this process's."""
+    on = case.backend == "native"
+    threads = case.threads if on and case.threads != native.info()["threads"] else None
+    return force(native=on, threads=threads)
 
 
 def _library_forward(case: Case, module: Any, inp: Inputs) -> Callable[..., Tensor]:

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 import hlgauss_torch
-from hlgauss_torch import native
+from hlgauss_torch import _backend, native
 from hlgauss_torch.native import _loader
 from hlgauss_torch.native._env import env_switch
 
@@ -133,12 +133,10 @@ def test_pure_python_wheel_says_why_it_has_no_kernels(tmp_path: Path) -> None:
 
 
 def test_info_says_which_path_runs_in_this_process() -> None:
-    previous = native.set_enabled(False)
-    try:
+    previous = native.enabled()
+    with _backend.force(native=False):
         info = native.info()
         assert info["path"] == "pytorch" and info["enabled"] is False
         expected = "set_enabled(False)" if native.available() else "not loaded"
         assert expected in info["why"]
-    finally:
-        native.set_enabled(previous)
     assert native.info()["path"] == ("native" if native.available() and previous else "pytorch")
