@@ -77,7 +77,7 @@ plt.show()
 # %%
 obs = torch.as_tensor(env.reset(), dtype=torch.float32)
 with torch.no_grad():
-    logits = model.policy.predict_value_logits(obs)
+    logits = model.policy.forward_value_logits(obs)
 probs = torch.softmax(logits, -1)[:3]
 centers = model.policy.value_net.centers
 for i, p in enumerate(probs):

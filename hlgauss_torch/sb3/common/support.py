@@ -7,6 +7,7 @@ import warnings
 from typing import Any, Literal
 
 import torch as th
+from stable_baselines3.common.base_class import BaseAlgorithm
 
 from ..._validation import check_choice
 from ...support import bin_centers, check_range, check_real, uniform_edges, uniform_locations
@@ -145,9 +146,8 @@ def check_sigma(sigma: float | None, sigma_ratio: float) -> None:
 
 
 def check_algorithm_args(
-    algorithm: str,
+    algorithm: type[BaseAlgorithm],
     policy: Any,
-    policy_class: type,
     policy_kwargs: dict[str, Any] | None,
     v_min: float | None,
     v_max: float | None,
@@ -160,9 +160,9 @@ def check_algorithm_args(
     Returns :func:`resolve_support`'s result.
 
     Args:
-        algorithm: The algorithm's class name, for the messages.
+        algorithm: The algorithm's class; a policy class must be (or subclass) its
+            ``"MlpPolicy"``.
         policy: The ``policy`` argument: an alias (checked by SB3) or a class.
-        policy_class: The class a policy class must be (or subclass).
         policy_kwargs: The ``policy_kwargs`` argument.
         v_min: The ``v_min`` argument.
         v_max: The ``v_max`` argument.
@@ -173,28 +173,26 @@ def check_algorithm_args(
     Raises:
         ValueError: For a bad ``sigma``/``sigma_ratio`` or support (see
             :func:`check_sigma`, :func:`resolve_support`).
-        TypeError: For a policy class that is not ``policy_class``.
+        TypeError: For a policy class that is not the algorithm's ``"MlpPolicy"``.
     """
     check_sigma(sigma, sigma_ratio)
     resolved = resolve_support(policy_kwargs, v_min, v_max, num_bins)
-    if isinstance(policy, type) and not issubclass(policy, policy_class):
-        raise TypeError(
-            f"{algorithm} needs a {policy_class.__name__} (or a subclass), got {policy.__name__}"
-        )
+    check_policy(algorithm.__name__, policy, algorithm.policy_aliases["MlpPolicy"], cls=True)
     return resolved
 
 
-def check_policy(algorithm: str, policy: Any, policy_class: type) -> None:
-    """Raises ``TypeError`` unless the built policy is a ``policy_class``.
+def check_policy(algorithm: str, policy: Any, policy_class: type, cls: bool = False) -> None:
+    """Raises ``TypeError`` unless ``policy`` is a ``policy_class`` (or, with ``cls``, a subclass).
 
     ``load`` skips the constructor's checks (it passes the saved policy class), so the
-    algorithms check the policy they built too.
+    algorithms check the policy they built too. With ``cls``, a policy given by its alias
+    (a string) passes: SB3 checks those.
     """
-    if not isinstance(policy, policy_class):
-        raise TypeError(
-            f"{algorithm} needs a {policy_class.__name__} (or a subclass), got "
-            f"{type(policy).__name__}"
-        )
+    if cls and not isinstance(policy, type):
+        return
+    if not (issubclass(policy, policy_class) if cls else isinstance(policy, policy_class)):
+        name = policy.__name__ if cls else type(policy).__name__
+        raise TypeError(f"{algorithm} needs a {policy_class.__name__} (or a subclass), got {name}")
 
 
 def check_centers(algorithm: str, centers: th.Tensor, loss_centers: th.Tensor) -> None:

@@ -218,15 +218,7 @@ class HLGaussDQN(DQN):
     ) -> None:
         check_choice("loss", loss, LOSSES)
         kwargs, v_min_, v_max_, num_bins_ = check_algorithm_args(
-            "HLGaussDQN",
-            policy,
-            CategoricalDQNPolicy,
-            policy_kwargs,
-            v_min,
-            v_max,
-            num_bins,
-            sigma,
-            sigma_ratio,
+            type(self), policy, policy_kwargs, v_min, v_max, num_bins, sigma, sigma_ratio
         )
         if kwargs.get("loss", loss) != loss:
             raise ValueError(

@@ -151,15 +151,7 @@ class HLGaussPPO(PPO):
         sigma_ratio: float = DEFAULT_SIGMA_RATIO,
     ) -> None:
         kwargs, v_min_, v_max_, num_bins_ = check_algorithm_args(
-            "HLGaussPPO",
-            policy,
-            CategoricalActorCriticPolicy,
-            policy_kwargs,
-            v_min,
-            v_max,
-            num_bins,
-            sigma,
-            sigma_ratio,
+            type(self), policy, policy_kwargs, v_min, v_max, num_bins, sigma, sigma_ratio
         )
         if isinstance(clip_range_vf, (int, float)) and not clip_range_vf > 0:
             raise ValueError(

@@ -141,15 +141,7 @@ class HLGaussSAC(SAC):
         sigma_ratio: float = DEFAULT_SIGMA_RATIO,
     ) -> None:
         kwargs, v_min_, v_max_, num_bins_ = check_algorithm_args(
-            "HLGaussSAC",
-            policy,
-            CategoricalSACPolicy,
-            policy_kwargs,
-            v_min,
-            v_max,
-            num_bins,
-            sigma,
-            sigma_ratio,
+            type(self), policy, policy_kwargs, v_min, v_max, num_bins, sigma, sigma_ratio
         )
         super().__init__(
             policy,
