@@ -66,7 +66,7 @@ def fit(
 
     def predict(inp: torch.Tensor) -> torch.Tensor:
         o = model(inp)
-        return o.squeeze(-1) if loss_fn is None else loss_fn.value(o)  # type: ignore[operator]
+        return o.squeeze(-1) if loss_fn is None else loss_fn.value_from_logits(o)  # type: ignore[operator]
 
     for _ in range(epochs):
         for idx in torch.randperm(len(x)).split(64):
@@ -74,7 +74,7 @@ def fit(
             if method == "mse":
                 loss = F.mse_loss(o.squeeze(-1), y_noisy[idx])
             elif method == "mse_categorical":
-                loss = F.mse_loss(loss_fn.value(o), y_noisy[idx])  # type: ignore[union-attr]
+                loss = F.mse_loss(loss_fn.value_from_logits(o), y_noisy[idx])  # type: ignore[union-attr]
             else:
                 loss = loss_fn(o, y_noisy[idx])  # type: ignore[misc]
             opt.zero_grad(set_to_none=True)

@@ -188,9 +188,9 @@ def _run_case(case: tuple[Any, ...], device: torch.device, seed: int) -> dict[st
     if kind == "c51":
         p = target.double()
     elif kind == "two_hot":
-        p = ref_two_hot(target, module.support)
+        p = ref_two_hot(target, module.centers)
     else:
-        p = ref_hl_gauss(target, module.support, module.sigma, module.out_of_range)
+        p = ref_hl_gauss(target, module.edges, module.sigma, module.out_of_range)
     ref = ref_loss(l64, p, reduction, weight, mask)
     (ref_grad,) = torch.autograd.grad(ref.sum(), l64)
     loss_err, grad_err = _errors(out.detach(), grad, ref.detach(), ref_grad)
@@ -214,7 +214,7 @@ def _readout_cases(device: torch.device) -> list[dict[str, Any]]:
         loss = HLGaussLoss(LO, HI, 51).to(device)
         logits = (torch.randn(shape, generator=g) * 3).to(device)
         with torch.no_grad():
-            value = loss.value(logits)
+            value = loss.value_from_logits(logits)
         ref = torch.softmax(logits.double(), -1) @ loss.centers.double()
         err = float((value.double() - ref).abs().max() / (HI - LO))
         rows.append({"case": f"value {shape}", "passed": err <= 1e-6, "abs_err_over_range": err})
@@ -299,8 +299,8 @@ def check_compile(device: torch.device, quick: bool) -> dict[str, Any]:
     value_fn = _loss_fns(device)["hl_gauss"]
     try:
         logits = _case_inputs((64,), 51, "hl_gauss", device, 4)[0]
-        compiled_value = torch.compile(value_fn.value, fullgraph=True, backend=backend)
-        err = float((compiled_value(logits) - value_fn.value(logits)).abs().max())
+        compiled_value = torch.compile(value_fn.value_from_logits, fullgraph=True, backend=backend)
+        err = float((compiled_value(logits) - value_fn.value_from_logits(logits)).abs().max())
         rows.append({"loss": "value readout", "backend": backend, "passed": err <= 1e-5})
     except Exception as exc:
         rows.append({"loss": "value readout", "passed": False, "error": repr(exc)[:500]})
@@ -341,7 +341,7 @@ def _train_step(
     out.backward()
     opt.step()
     with torch.no_grad():
-        loss.value(model(x))
+        loss.value_from_logits(model(x))
 
 
 def check_no_sync(device: torch.device, quick: bool) -> dict[str, Any]:

@@ -72,7 +72,7 @@ def run(loss_name: str, seed: int, steps: int, batch: int) -> dict[str, Any]:
 
     def predict(inp: torch.Tensor) -> torch.Tensor:
         out = model(inp)
-        return out.squeeze(-1) if loss_fn is None else loss_fn.value(out)
+        return out.squeeze(-1) if loss_fn is None else loss_fn.value_from_logits(out)
 
     curves, finals = [], []
     for phase, b in enumerate(BIASES):

@@ -7,8 +7,8 @@
 # from the MSE agent, and nothing else:
 #
 # 1. the last layer outputs `num_actions * num_bins` logits instead of `num_actions` values;
-# 2. the Q-values are the expected values of those logits (`loss_fn.value(logits)`), for
-#    acting and for the TD target;
+# 2. the Q-values are the expected values of those logits
+#    (`loss_fn.value_from_logits(logits)`), for acting and for the TD target;
 # 3. the TD loss is `loss_fn(logits of the taken actions, td_target)` instead of
 #    `F.mse_loss(q of the taken actions, td_target)`.
 #
@@ -101,7 +101,7 @@ def make_loss(cfg: Config) -> HLGaussLoss | None:
 def q_values(net: QNetwork, loss_fn: HLGaussLoss | None, obs: torch.Tensor) -> torch.Tensor:
     """(B, A) Q-values: the network's outputs, or the expected values of its logits."""
     out = net(obs)
-    return out if loss_fn is None else loss_fn.value(out)
+    return out if loss_fn is None else loss_fn.value_from_logits(out)
 
 
 # %% [markdown]
@@ -174,7 +174,7 @@ def train(cfg: Config, on_update: Callable[..., None] | None = None) -> dict[str
             if loss_fn is None:
                 loss = F.mse_loss(taken, td_target)
             elif cfg.loss == "mse_categorical":
-                loss = F.mse_loss(loss_fn.value(taken), td_target)
+                loss = F.mse_loss(loss_fn.value_from_logits(taken), td_target)
             else:
                 loss = loss_fn(taken, td_target)
             opt.zero_grad()

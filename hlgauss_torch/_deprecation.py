@@ -21,8 +21,14 @@ def warn(old: str, new: str, stacklevel: int = 3) -> None:
     """Warns that ``old`` is deprecated in favour of ``new``.
 
     ``stacklevel`` 3 points at the caller's caller: the user's line when called from a
-    deprecated method or wrapper.
+    deprecated method or wrapper. Silent while ``torch.compile`` traces (the warning is
+    given by eager calls), so that an old spelling in compiled code still compiles with
+    ``fullgraph=True``.
     """
+    import torch
+
+    if torch.compiler.is_compiling():
+        return
     warnings.warn(
         f"{old} is deprecated and will be removed in the next release; use {new} instead",
         DeprecationWarning,

@@ -223,3 +223,18 @@ def test_old_projection_state_dict_loads_into_centers() -> None:
     proj = CategoricalProjection(0.0, 1.0, 4)
     proj.load_state_dict({"atoms": centers})
     assert torch.equal(proj.centers, centers)
+
+
+def test_old_spellings_still_compile_with_fullgraph() -> None:
+    loss = HLGaussLoss(0.0, 1.0, 11)
+    logits = torch.randn(4, 11)
+
+    def old_readout(x: torch.Tensor) -> torch.Tensor:
+        return loss.value(x) + 0 * loss.support.sum()
+
+    compiled = torch.compile(old_readout, fullgraph=True, backend="eager")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # traced code gives no warning, so cannot break
+        torch.testing.assert_close(compiled(logits), loss.value_from_logits(logits))
+    with pytest.warns(DeprecationWarning, match="value_from_logits"):
+        loss.value(logits)  # eager calls still warn
