@@ -62,6 +62,9 @@ VARIANTS: dict[str, tuple[str, str, dict[str, Any]]] = {
     # HL-Gauss gained more from 1e-3 than MSE did: does a still larger step close the gap?
     "hl_gauss_lr3e-3": ("hl_gauss", "learning rate", {"learning_rate": 3e-3}),
     "mse_lr3e-3": ("mse", "learning rate", {"learning_rate": 3e-3}),
+    # C51 goes into the long run too, so it gets the same learning-rate sweep
+    "c51_lr1e-3": ("c51", "learning rate", {"learning_rate": 1e-3}),
+    "c51_lr3e-3": ("c51", "learning rate", {"learning_rate": 3e-3}),
     "hl_gauss_sigma4": ("hl_gauss", "sigma / bin width", {"sigma_ratio": 4.0}),
     "hl_gauss_sigma2": ("hl_gauss", "sigma / bin width", {"sigma_ratio": 2.0}),
     "hl_gauss_eps3.125e-4": ("hl_gauss", "Adam eps", {"adam_eps": 3.125e-4}),
