@@ -124,11 +124,12 @@ def test_policy_builds_the_network_of_its_loss() -> None:
 def test_renamed_readouts_keep_their_old_names_with_a_warning() -> None:
     q_net = tiny_dqn(loss="hl_gauss").q_net
     logits = q_net.forward_logits(th.zeros(3, 4))
-    with pytest.warns(DeprecationWarning, match="use CategoricalQNetwork.value_from_logits"):
+    renamed = r"q_values_from_logits is deprecated.*\.value_from_logits"
+    with pytest.warns(DeprecationWarning, match=renamed):
         old = q_net.q_values_from_logits(logits)
     th.testing.assert_close(old, q_net.value_from_logits(logits))
     th.testing.assert_close(q_net.probs_from_logits(logits), logits.softmax(-1))
-    with pytest.warns(DeprecationWarning, match="make_centers"):
+    with pytest.warns(DeprecationWarning, match=r"make_centers\(head_type=...\).*layout="):
         centers = make_centers(0.0, 1.0, 4, head_type="atoms")
     th.testing.assert_close(centers, make_centers(0.0, 1.0, 4, "atoms"))
 

@@ -55,10 +55,11 @@ def test_is_a_ppo_with_categorical_critic() -> None:
     th.testing.assert_close(logits2, logits)
     th.testing.assert_close(log_prob2, log_prob)
     th.testing.assert_close(policy.value_net.centers, HLGaussLoss(0.0, 50.0, 21).centers)
-    with pytest.warns(DeprecationWarning, match="use CategoricalActorCriticPolicy.forward_value"):
+    renamed = r"predict_value_logits is deprecated.*\.forward_value_logits"
+    with pytest.warns(DeprecationWarning, match=renamed):
         th.testing.assert_close(policy.predict_value_logits(obs), logits)
     latent = th.zeros(2, policy.mlp_extractor.latent_dim_vf)
-    with pytest.warns(DeprecationWarning, match="use CategoricalValueHead.forward_logits"):
+    with pytest.warns(DeprecationWarning, match=r"Head.logits is .*\.forward_logits"):
         th.testing.assert_close(
             policy.value_net.logits(latent), policy.value_net.forward_logits(latent)
         )

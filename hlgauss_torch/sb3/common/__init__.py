@@ -31,7 +31,6 @@ from .support import (
     resolve_support,
 )
 from .torch_layers import MinAtarCNN, default_cnn_extractor
-from .utils import deprecated_alias
 
 __all__ = [
     "DEFAULT_NUM_BINS",
@@ -51,7 +50,6 @@ __all__ = [
     "check_support_args",
     "clip_grad_norm",
     "default_cnn_extractor",
-    "deprecated_alias",
     "make_centers",
     "maybe_register_minatar",
     "minatar_dqn_kwargs",

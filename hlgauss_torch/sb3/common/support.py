@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import math
-import warnings
 from typing import Any, Literal
 
 import torch as th
 from stable_baselines3.common.base_class import BaseAlgorithm
 
+from ... import _deprecation
 from ..._validation import check_choice
 from ...support import bin_centers, check_range, check_real, uniform_edges, uniform_locations
 
@@ -38,13 +38,9 @@ Layout = Literal["histogram", "atoms"]
 _LAYOUTS: tuple[str, ...] = ("histogram", "atoms")
 
 
+@_deprecation.legacy_arguments(renamed={"head_type": "layout"})
 def make_centers(
-    v_min: float,
-    v_max: float,
-    num_bins: int,
-    layout: Layout = "histogram",
-    *,
-    head_type: str | None = None,
+    v_min: float, v_max: float, num_bins: int, layout: Layout = "histogram"
 ) -> th.Tensor:
     """Values the ``num_bins`` outputs of a categorical head stand for, shape ``(K,)``.
 
@@ -56,7 +52,6 @@ def make_centers(
             ``linspace(v_min, v_max, K + 1)``, read out at the bin centres (HL-Gauss, as
             :class:`~hlgauss_torch.HLGaussLoss`); ``"atoms"``: ``K`` atoms
             ``linspace(v_min, v_max, K)`` (Two-Hot, C51).
-        head_type: Deprecated name of ``layout``.
 
     Returns:
         A float32 tensor of shape ``(K,)``.
@@ -68,13 +63,6 @@ def make_centers(
         >>> make_centers(0.0, 1.0, 2, "atoms")
         tensor([0., 1.])
     """
-    if head_type is not None:
-        warnings.warn(
-            "make_centers(head_type=...) is deprecated; use make_centers(layout=...)",
-            DeprecationWarning,
-            stacklevel=2,
-        )
-        layout = head_type  # type: ignore[assignment]
     check_choice("layout", layout, _LAYOUTS)
     if layout == "histogram":
         return bin_centers(uniform_edges(v_min, v_max, num_bins))

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import warnings
 from typing import Any, ClassVar, TypeVar, cast
 
 import torch as th
@@ -13,6 +12,7 @@ from stable_baselines3.dqn import DQN
 from torch import nn
 from torch.nn import functional as torch_f
 
+from ... import _deprecation
 from ... import functional as F
 from ..._validation import check_choice
 from ...losses import C51Loss, HLGaussLoss, TwoHotLoss
@@ -58,11 +58,8 @@ def _check_head_type(policy_kwargs: dict[str, Any], loss: str) -> None:
             f"policy_kwargs['head_type']={head_type!r} does not fit loss={loss!r}; leave "
             "head_type out: the policy builds the network the loss trains"
         )
-    warnings.warn(
-        "policy_kwargs['head_type'] is deprecated: the policy builds the network the loss "
-        "trains; leave head_type out",
-        DeprecationWarning,
-        stacklevel=3,
+    _deprecation.warn(
+        "policy_kwargs['head_type']", "loss alone (the policy builds its network)", stacklevel=4
     )
 
 

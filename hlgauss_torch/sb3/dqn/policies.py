@@ -17,7 +17,6 @@ References:
 
 from __future__ import annotations
 
-import warnings
 from typing import Any, Literal
 
 import torch as th
@@ -32,12 +31,12 @@ from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from stable_baselines3.dqn.policies import DQNPolicy, QNetwork
 from torch import nn
 
+from ... import _deprecation
 from ... import functional as F
 from ..._validation import check_choice
 from ...support import SupportModule
 from ..common.support import Layout, check_support_args, make_centers
 from ..common.torch_layers import MinAtarCNN, default_cnn_extractor
-from ..common.utils import deprecated_alias
 
 __all__ = [
     "LOSSES",
@@ -95,11 +94,8 @@ def _legacy_loss(loss: str, head_type: str | None) -> str:
     """``loss``, or for a policy given the deprecated ``head_type``, a loss of that network."""
     if head_type is None:
         return loss
-    warnings.warn(
-        "the policy argument head_type is deprecated: the network follows from loss "
-        "(HLGaussDQN passes it to the policy); leave head_type out",
-        DeprecationWarning,
-        stacklevel=3,
+    _deprecation.warn(
+        "the policy argument head_type", "loss (HLGaussDQN passes its own)", stacklevel=4
     )
     return loss_for_head_type(loss, head_type)
 
@@ -227,7 +223,7 @@ class CategoricalQNetwork(SupportModule, QNetwork):
         """Expected Q-values ``(*batch, A)`` of logits ``(*batch, A, K)``, in float32."""
         return F.expected_value(logits, self.centers)
 
-    q_values_from_logits = deprecated_alias("value_from_logits", "q_values_from_logits")
+    q_values_from_logits = _deprecation.Alias("value_from_logits")
 
     def forward(self, obs: PyTorchObs) -> th.Tensor:
         """Expected Q-values ``(B, A)``."""

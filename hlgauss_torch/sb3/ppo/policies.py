@@ -25,11 +25,11 @@ from stable_baselines3.common.torch_layers import (
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from torch import nn
 
+from ... import _deprecation
 from ... import functional as F
 from ...support import SupportModule
 from ..common.support import check_support_args, make_centers
 from ..common.torch_layers import MinAtarCNN, default_cnn_extractor
-from ..common.utils import deprecated_alias
 
 __all__ = [
     "CategoricalActorCriticCnnPolicy",
@@ -76,7 +76,7 @@ class CategoricalValueHead(SupportModule):
         """Logits ``(B, K)``."""
         return self.linear(latent_vf)
 
-    logits = deprecated_alias("forward_logits", "logits")
+    logits = _deprecation.Alias("forward_logits")
 
     def probs_from_logits(self, logits: th.Tensor) -> th.Tensor:
         """Softmax probabilities ``(B, K)`` of logits ``(B, K)``, in float32."""
@@ -242,7 +242,7 @@ class CategoricalActorCriticPolicy(ActorCriticPolicy):
         latent_vf = self.mlp_extractor.forward_critic(features)
         return self.value_net.forward_logits(latent_vf)
 
-    predict_value_logits = deprecated_alias("forward_value_logits", "predict_value_logits")
+    predict_value_logits = _deprecation.Alias("forward_value_logits")
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
