@@ -62,6 +62,9 @@ VARIANTS: dict[str, tuple[str, str, dict[str, Any]]] = {
     # HL-Gauss gained more from 1e-3 than MSE did: does a still larger step close the gap?
     "hl_gauss_lr3e-3": ("hl_gauss", "learning rate", {"learning_rate": 3e-3}),
     "mse_lr3e-3": ("mse", "learning rate", {"learning_rate": 3e-3}),
+    "hl_gauss_lr1e-2": ("hl_gauss", "learning rate", {"learning_rate": 1e-2}),
+    "mse_lr1e-2": ("mse", "learning rate", {"learning_rate": 1e-2}),
+    "mse_categorical_lr3e-3": ("mse_categorical", "learning rate", {"learning_rate": 3e-3}),
     # C51 goes into the long run too, so it gets the same learning-rate sweep
     "c51_lr1e-3": ("c51", "learning rate", {"learning_rate": 1e-3}),
     "c51_lr3e-3": ("c51", "learning rate", {"learning_rate": 3e-3}),
@@ -88,7 +91,9 @@ def config(
     """The loss, the ``HLGaussDQN`` keyword arguments and the step budget of one variant.
 
     ``spec`` is ``(loss, factor, overrides)`` (default ``VARIANTS[variant]``). Overrides go to
-    ``HLGaussDQN`` as they are, except: ``support="padded"`` (widen the support with
+    ``HLGaussDQN`` as they are, except: ``recipe="tuned"`` (start from the loss's shipped
+    recipe, ``minatar_dqn_kwargs(loss)`` or ``cartpole_dqn_kwargs(loss)``, instead of the
+    schedule every loss shares), ``support="padded"`` (widen the support with
     ``padded_range``), ``adam_eps`` (Adam's eps), ``cnn_width`` (MinAtarCNN's channels and
     features times this factor), ``n_envs`` (that many environments stepped together, with
     ``train_freq`` divided by it so that the updates per transition stay the same) and
@@ -98,11 +103,12 @@ def config(
     from hlgauss_torch.sb3.hyperparams import cartpole_dqn_kwargs, minatar_dqn_kwargs
 
     loss, _, overrides = spec or VARIANTS[variant]
-    # the schedule and support every loss shares: what the diagnosis varies one factor of
+    # the schedule and support every loss shares (what the diagnosis varies one factor of),
+    # or the loss's shipped recipe
     recipe = cartpole_dqn_kwargs if game.startswith("CartPole") else minatar_dqn_kwargs
-    cfg: dict[str, Any] = recipe(loss, tuned=False)
-    del cfg["loss"]
     over = dict(overrides)
+    cfg: dict[str, Any] = recipe(loss, tuned=over.pop("recipe", None) == "tuned")
+    del cfg["loss"]
     over.pop("reward_noise", None)
     if over.pop("support", None) == "padded":
         cfg["v_min"], cfg["v_max"] = padded_range(cfg["v_min"], cfg["v_max"], 51, sigma_ratio=0.75)

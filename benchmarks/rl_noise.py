@@ -25,7 +25,11 @@ GAMES = ("CartPole-v1", "MinAtar/SpaceInvaders-v1", "MinAtar/Breakout-v1")
 NOISE = (0.0, 0.3, 1.0)
 LOSSES = ("mse", "hl_gauss")
 VARIANTS: dict[str, tuple[str, str, dict[str, Any]]] = {
-    f"{loss}_noise{eta:g}": (loss, f"reward noise {eta:g}", {"reward_noise": eta})
+    f"{loss}_noise{eta:g}": (
+        loss,
+        f"reward noise {eta:g}",
+        {"recipe": "tuned", "reward_noise": eta},
+    )
     for loss in LOSSES
     for eta in NOISE
 }

@@ -21,7 +21,9 @@ GAMES = ("MinAtar/SpaceInvaders-v1", "MinAtar/Breakout-v1")
 WIDTHS = (1, 4)
 LOSSES = ("mse", "hl_gauss")
 VARIANTS: dict[str, tuple[str, str, dict[str, Any]]] = {
-    f"{loss}_w{w}": (loss, f"CNN width {w}x", {"cnn_width": w}) for loss in LOSSES for w in WIDTHS
+    f"{loss}_w{w}": (loss, f"CNN width {w}x", {"recipe": "tuned", "cnn_width": w})
+    for loss in LOSSES
+    for w in WIDTHS
 }
 BASELINE = {loss: f"{loss}_w1" for loss in LOSSES}
 

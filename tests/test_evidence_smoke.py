@@ -91,14 +91,16 @@ def test_sweeps_copy_identical_runs_instead_of_training_them_again(tmp_path, mon
 
     monkeypatch.setattr(_common, "RESULTS", tmp_path)
     game = "MinAtar/Breakout-v1"
-    loss, cfg, steps = rl_diagnose.config("hl_gauss", True, game)
-    hyper = {k: str(v) for k, v in cfg.items()} | {"overrides": "{}"}
+    # the noiseless run of the shipped recipe is a learning-rate variant of the diagnosis
+    spec = NOISE_VARIANTS["hl_gauss_noise0"]
+    loss, cfg, steps = rl_diagnose.config("hl_gauss_noise0", True, game, spec)
+    hyper = {k: str(v) for k, v in cfg.items()} | {"overrides": "{'learning_rate': 0.001}"}
     source = _common.RawStore("rl_diagnose", True)
     source.save(
         "run",
         dict(
             game=game,
-            variant="hl_gauss",
+            variant="hl_gauss_lr1e-3",
             loss=loss,
             seed=0,
             steps=steps,
@@ -114,7 +116,7 @@ def test_sweeps_copy_identical_runs_instead_of_training_them_again(tmp_path, mon
     assert left == [noisy, other_seed]
     (copied,) = store.load_all()
     assert copied["variant"] == "hl_gauss_noise0" and copied["area"] == 1.0
-    assert copied["reused_from"] == "rl_diagnose: hl_gauss seed 0"
+    assert copied["reused_from"] == "rl_diagnose: hl_gauss_lr1e-3 seed 0"
 
 
 def test_long_run_trains_each_loss_with_its_shipped_recipe() -> None:
