@@ -1,4 +1,4 @@
-"""Training throughput: SB3 ``DQN`` vs ``HLGaussDQN`` (issue 4, goal 5).
+"""Training throughput: SB3 ``DQN`` vs ``HLGaussDQN``.
 
 Environment steps per second of ``model.learn`` for SB3's own ``DQN`` (Huber loss, scalar
 head) and for ``HLGaussDQN`` with each loss, alternating candidates in shuffled order within
@@ -88,7 +88,7 @@ def render(payload: dict[str, Any]) -> str:
     rows, rounds, steps = payload["runs"], payload["config"]["rounds"], payload["config"]["steps"]
     pairs = tuple(f"{c} / {b}" for c, b in LIKE_FOR_LIKE)
     lines = [
-        "# DQN training throughput (issue 4)",
+        "# DQN training throughput",
         "",
         f"Env steps per second of `learn({steps})`, {rounds} alternating rounds, 1 thread; "
         "median of per-round ratios to SB3 `DQN` (wall; CPU time in parentheses). "

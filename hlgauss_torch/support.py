@@ -363,4 +363,3 @@ class SupportModule(torch.nn.Module):
         return out
 
 
-_SupportModule = SupportModule  # the name hlgauss_torch.sb3 imports

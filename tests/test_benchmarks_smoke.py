@@ -96,3 +96,16 @@ def test_loss_speed_module_entry_point_env_quick(tmp_path: Path) -> None:
     assert res["meta"]["quick"] is True
     assert res["accuracy"]["passed"] is True
     assert [r["shape"] for r in res["timings"]] == ["(32, 51)"]
+
+
+def test_compare_trees_probe_imports_the_given_tree(tmp_path: Path) -> None:
+    from benchmarks import compare_trees
+
+    # a tree whose hlgauss_torch is a stub: the probe must import it, not the installed one
+    stub = tmp_path / "hlgauss_torch"
+    stub.mkdir()
+    (stub / "__init__.py").write_text("raise ImportError('the stub tree was imported')\n")
+    with pytest.raises(RuntimeError, match="the stub tree was imported"):
+        compare_trees._run_probe(tmp_path, "loss", quick=True)
+    figures = compare_trees._run_probe(ROOT, "loss", quick=True)
+    assert len(figures) == 6 and all(v > 0 for v in figures.values())
