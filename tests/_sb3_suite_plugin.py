@@ -5,7 +5,33 @@ whose root is the installed SB3 version's sdist. It swaps the class at configura
 SB3's test modules are imported (so their ``from stable_baselines3 import DQN`` gets ``HLGaussDQN``,
 and their ``model_class == DQN`` branches take the DQN path), then keeps only the DQN cases:
 those parametrised with the swapped class, and the tests not parametrised by algorithm whose
-code uses ``DQN``, less those in :data:`LEFT_OUT`.
+code uses ``DQN``, less those in :data:`LEFT_OUT`. The cases in :data:`EXTRA_KWARGS` run
+with those arguments added to their ``DQN(...)`` call.
+
+``test_her.py::test_performance_her[10]`` runs with ``loss="huber"`` and SB3's for-loop Adam
+(``fused=False``): it asserts 90 % success on BitFlipping-10 with HER (``n_sampled_goal=5``,
+"future") after 1500 steps at ``seed=0`` with SB3's DQN hyper-parameters, and with those two
+arguments ``HLGaussDQN`` trains to SB3's ``DQN`` parameters bit for bit through its own
+``train()`` (HER's relabelled replay included), so it reaches SB3's 98 %. The threshold is a
+single-seed result even for SB3: its own ``DQN`` reaches 98 %, 62 % and 24 % at seeds 0, 1, 2,
+and fused Adam (the same update up to float rounding) 70 %, 80 %, 24 %. HL-Gauss does not reach
+it with any setting tried (success over the last 50 episodes, seeds 0, 1, 2; rewards -1 a step
+and 0 at the goal, gamma 0.99, HER's relabelled transitions do not terminate at the goal, so
+``return_range(-1, 0, 0.99) == (-100, 0)``; the TD targets seen span about [-12, 0.5]):
+
+* default support ``[-10, 10]``: 0 %, 0 %, 0 % (19 % of the targets clipped, warned);
+* ``(-100, 0)`` (``return_range``): 2 %, 0 %, 2 %; with sigma_ratio 3: 2 %, 2 %, 6 %; with 201
+  bins: 0 %, 0 %, 2 %; at learning rates 5e-4, 5e-3, 1e-2 (the test's is 2e-3): 0-2 %, 0-8 %,
+  0-6 %; with the head started at -1 (``init_categorical_bias_``) instead of the support's
+  middle, -50: 2 %, 6 %, 4 %;
+* ``(-10, 0)``: 0 %, 0 %, 0 % (70 % clipped); ``(-20, 20)``: 0 %, 0 %, 0 % (at 5e-3: 0-2 %; 6000
+  steps at seed 0: 0 %, the targets drifting down to -20); ``(-100, 100)``: 30 %, 0 %, 6 %;
+  ``[-10, 10]`` with sigma_ratio 3: 0 %, 0 %, 16 %;
+* Two-Hot on ``(-20, 20)``: 0 %, 0 %; while ``mse_categorical`` (the same categorical network
+  trained by MSE on its expected value) on ``(-20, 20)``: 100 %, 100 %, 100 %.
+
+So it is the cross-entropy losses, not the categorical head, the support or the HER plumbing,
+that miss this threshold; the SB3 guide records the same numbers.
 """
 
 from __future__ import annotations
@@ -25,11 +51,15 @@ LEFT_OUT = {
     # no DQN case: deletes stable_baselines3 from sys.modules and imports it afresh, which
     # undoes the swap for the tests after it
     "test_logger.py::test_sb3_import_without_optional_deps",
-    # a learning threshold (90 % success on BitFlipping-10 with HER after 1500 steps, with
-    # hyper-parameters tuned for SB3's DQN) that HLGaussDQN does not reach: 0 % with the
-    # default support, 0-30 % with supports covering the returns, while loss="huber" on
-    # the same code path reaches SB3's 92 %; 90 s of the run
-    "test_her.py::test_performance_her[10]",
+}
+
+#: arguments added to the ``DQN(...)`` calls of these cases, and why (see the module docstring)
+EXTRA_KWARGS: dict[str, dict[str, Any]] = {
+    # SB3's DQN maths and optimizer through HLGaussDQN's train(): a single-seed learning
+    # threshold that SB3's own DQN meets at this seed only, and HL-Gauss at none of its settings
+    "test_her.py::test_performance_her[10]": dict(
+        loss="huber", policy_kwargs=dict(optimizer_kwargs=dict(fused=False))
+    ),
 }
 
 
@@ -51,6 +81,29 @@ def _dqn_run_names(monkeypatch: pytest.MonkeyPatch) -> None:
         return learn(self, *args, tb_log_name=tb_log_name, **kwargs)
 
     monkeypatch.setattr(HLGaussDQN, "learn", learn_as_dqn)
+
+
+@pytest.fixture(autouse=True)
+def _extra_kwargs(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Adds :data:`EXTRA_KWARGS` to the ``DQN(...)`` calls of the cases named there."""
+    extra = next(
+        (kw for name, kw in EXTRA_KWARGS.items() if request.node.nodeid.endswith(name)), None
+    )
+    if extra is None:
+        return
+    if getattr(request.module, "DQN", None) is not HLGaussDQN:
+        raise RuntimeError(f"{request.node.nodeid}: its module's DQN is not HLGaussDQN")
+
+    def dqn(*args: Any, **kwargs: Any) -> HLGaussDQN:
+        for key, value in extra.items():
+            if isinstance(value, dict):
+                value = {**(kwargs.get(key) or {}), **value}
+            elif key in kwargs:
+                raise RuntimeError(f"{request.node.nodeid} already passes {key}")
+            kwargs[key] = value
+        return HLGaussDQN(*args, **kwargs)
+
+    monkeypatch.setattr(request.module, "DQN", dqn)
 
 
 def _is_dqn_case(item: pytest.Item) -> bool:
