@@ -55,8 +55,8 @@ from .support import (
     check_range,
     check_real,
     check_sigma,
+    uniform_centers,
     uniform_edges,
-    uniform_locations,
     validate_support,
 )
 
@@ -561,7 +561,7 @@ class TwoHotLoss(_CategoricalLoss):
         super().__init__(reduction)
         check_choice("nan_policy", nan_policy, NAN_POLICIES)
         bins, device = _resolve_support(
-            min_value, max_value, num_bins, centers, uniform_locations, "centers"
+            min_value, max_value, num_bins, centers, uniform_centers, "centers"
         )
         self.nan_policy: NanPolicy = nan_policy
         self.validate_args = validate_args
@@ -655,7 +655,7 @@ class CategoricalProjection(SupportModule):
     ) -> None:
         super().__init__()
         bins, device = _resolve_support(
-            min_value, max_value, num_bins, centers, uniform_locations, "centers"
+            min_value, max_value, num_bins, centers, uniform_centers, "centers"
         )
         self.register_buffer("centers", bins.to(device))
 
@@ -725,7 +725,7 @@ class C51Loss(_CategoricalLoss):
     ) -> None:
         super().__init__(reduction)
         bins, device = _resolve_support(
-            min_value, max_value, num_bins, centers, uniform_locations, "centers"
+            min_value, max_value, num_bins, centers, uniform_centers, "centers"
         )
         self._register(bins, device)
 

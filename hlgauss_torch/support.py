@@ -7,7 +7,7 @@ loss, head and projection:
 * **edges** ``e_0 < ... < e_K`` of K histogram bins (HL-Gauss, §3.1), whose **centers**
   ``(e_i + e_{i+1}) / 2`` are used for the readout;
 * **centers** ``z_0 < ... < z_{K-1}`` alone, the atoms of Two-Hot (§3.1) and C51 (§3.2),
-  where the readout is ``sum_i p_i z_i`` (:func:`uniform_locations` builds uniform ones).
+  where the readout is ``sum_i p_i z_i`` (:func:`uniform_centers` builds uniform ones).
 
 All tensors here are 1-D; the losses keep them as buffers.
 """
@@ -34,6 +34,7 @@ __all__ = [
     "padded_range",
     "return_range",
     "transformed_edges",
+    "uniform_centers",
     "uniform_edges",
     "uniform_locations",
     "validate_support",
@@ -182,19 +183,29 @@ def uniform_edges(
     ).to(dtype)
 
 
-def uniform_locations(
+def uniform_centers(
     min_value: float, max_value: float, num_bins: int, dtype: torch.dtype = torch.float32
 ) -> Tensor:
     """The ``num_bins`` atoms ``linspace(min_value, max_value, num_bins)`` (Two-Hot, C51).
 
     Examples:
-        >>> uniform_locations(-1.0, 1.0, 5)
+        >>> uniform_centers(-1.0, 1.0, 5)
         tensor([-1.0000, -0.5000,  0.0000,  0.5000,  1.0000])
     """
     check_range(min_value, max_value, num_bins)
     return torch.linspace(
         float(min_value), float(max_value), int(num_bins), dtype=torch.float64
     ).to(dtype)
+
+
+def uniform_locations(
+    min_value: float, max_value: float, num_bins: int, dtype: torch.dtype = torch.float32
+) -> Tensor:
+    """Deprecated name of :func:`uniform_centers` (the package calls atoms ``centers``)."""
+    from ._deprecation import warn
+
+    warn("uniform_locations", "uniform_centers")
+    return uniform_centers(min_value, max_value, num_bins, dtype)
 
 
 def bin_centers(edges: Tensor) -> Tensor:
@@ -361,5 +372,3 @@ class SupportModule(torch.nn.Module):
             if new.dtype.is_floating_point and new.dtype.itemsize < 4:
                 self._buffers[name] = old.to(device=new.device)
         return out
-
-

@@ -238,3 +238,12 @@ def test_old_spellings_still_compile_with_fullgraph() -> None:
         torch.testing.assert_close(compiled(logits), loss.value_from_logits(logits))
     with pytest.warns(DeprecationWarning, match="value_from_logits"):
         loss.value(logits)  # eager calls still warn
+
+
+def test_uniform_locations_is_uniform_centers_under_its_old_name() -> None:
+    from hlgauss_torch.support import uniform_centers, uniform_locations
+
+    with pytest.warns(DeprecationWarning, match="use uniform_centers instead") as caught:
+        old = uniform_locations(-1.0, 1.0, 5)
+    assert caught[0].filename == __file__  # points at the caller's line
+    assert torch.equal(old, uniform_centers(-1.0, 1.0, 5))

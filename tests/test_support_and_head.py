@@ -16,7 +16,7 @@ from hlgauss_torch import (
     padded_range,
     return_range,
 )
-from hlgauss_torch.support import bin_centers, uniform_edges, uniform_locations, validate_support
+from hlgauss_torch.support import bin_centers, uniform_centers, uniform_edges, validate_support
 
 ALL = [HLGaussLoss, TwoHotLoss, C51Loss, CategoricalProjection]
 
@@ -96,7 +96,7 @@ def test_custom_support_is_copied() -> None:
 
 def test_uniform_geometry() -> None:
     torch.testing.assert_close(uniform_edges(0.0, 1.0, 4), torch.tensor([0, 0.25, 0.5, 0.75, 1]))
-    torch.testing.assert_close(uniform_locations(-1.0, 1.0, 3), torch.tensor([-1.0, 0.0, 1.0]))
+    torch.testing.assert_close(uniform_centers(-1.0, 1.0, 3), torch.tensor([-1.0, 0.0, 1.0]))
     torch.testing.assert_close(bin_centers(torch.tensor([0.0, 1.0, 3.0])), torch.tensor([0.5, 2.0]))
     # built in float64 and rounded once: ends exact
     e = uniform_edges(-64.7, 483.3, 115)

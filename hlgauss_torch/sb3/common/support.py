@@ -10,7 +10,7 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 
 from ... import _deprecation
 from ..._validation import check_choice
-from ...support import bin_centers, check_range, check_real, uniform_edges, uniform_locations
+from ...support import bin_centers, check_range, check_real, uniform_centers, uniform_edges
 
 __all__ = [
     "DEFAULT_NUM_BINS",
@@ -66,7 +66,7 @@ def make_centers(
     check_choice("layout", layout, _LAYOUTS)
     if layout == "histogram":
         return bin_centers(uniform_edges(v_min, v_max, num_bins))
-    return uniform_locations(v_min, v_max, num_bins)
+    return uniform_centers(v_min, v_max, num_bins)
 
 
 def check_support_args(v_min: float, v_max: float, num_bins: int, layout: str) -> None:
