@@ -99,8 +99,9 @@ plt.show()
 # with `"CnnPolicy"`, `HLGaussDQN` picks `MinAtarCNN` for small images, and `"MinAtar/..."`
 # ids are registered on the fly. Rewards are 0/1 per step, so `[-10, 10]` (the paper's Atari
 # support) is ample. `minatar_dqn_kwargs("hl_gauss")` is HL-Gauss's best MinAtar recipe
-# (Adam at 1e-3). At this scale it still learns more slowly than MSE, which is what
-# `minatar_dqn_kwargs()` recommends (benchmarks/README.md, "Why HL-Gauss loses at small scale").
+# (Adam at 3e-3, 3x MSE's best learning rate): there it is level with MSE, which, the simpler
+# of equals, is what `minatar_dqn_kwargs()` recommends (benchmarks/README.md, "Why HL-Gauss
+# loses at small scale").
 
 # %%
 kwargs = minatar_dqn_kwargs("hl_gauss")  # the recipe: schedule, loss, support [-10, 10]

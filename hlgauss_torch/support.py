@@ -36,7 +36,6 @@ __all__ = [
     "transformed_edges",
     "uniform_centers",
     "uniform_edges",
-    "uniform_locations",
     "validate_support",
 ]
 

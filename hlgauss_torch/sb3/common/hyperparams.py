@@ -15,21 +15,24 @@ from typing import Any
 __all__ = ["cartpole_dqn_kwargs", "minatar_dqn_kwargs"]
 
 #: Per (setting, loss): what the one-factor diagnosis (``benchmarks/rl_diagnose.py``) found
-#: better than the shared schedule's value for that loss. The same learning-rate sweep ran for
-#: MSE, HL-Gauss and MSE on the categorical head, so each gets its own best value. On MinAtar
-#: (SpaceInvaders and Breakout, 50k steps) Adam at 1e-3 instead of 2.5e-4 raised the area under
-#: the learning curve of all three; a wider sigma did not help HL-Gauss there (see
-#: ``benchmarks/results/rl_diagnose.md``).
+#: better than the shared schedule's value for that loss. The same learning-rate sweep
+#: (6.25e-5 to 1e-2) ran for every loss, and each gets its own best value: the largest area
+#: under the learning curve, the last window's return breaking near-ties. On MinAtar
+#: (SpaceInvaders and Breakout, 50k steps, 3 seeds) the HL-Gauss cross-entropy needs a larger
+#: step than MSE: its area rose by 19 % [14 %, 23 %] from 1e-3 to 3e-3, where MSE's was level
+#: (+2 % [-3 %, +8 %]) and its last window fell (-7 % [-13 %, -1 %]). A wider sigma did not help
+#: HL-Gauss there (see ``benchmarks/results/rl_diagnose.md``).
 _TUNED: dict[tuple[str, str], dict[str, Any]] = {
-    ("minatar", "hl_gauss"): dict(learning_rate=1e-3),
+    ("minatar", "hl_gauss"): dict(learning_rate=3e-3),
     ("minatar", "mse"): dict(learning_rate=1e-3),
     ("minatar", "mse_categorical"): dict(learning_rate=1e-3),
 }
 
 #: The loss each recipe recommends: the best measured in that setting. CartPole (rl-zoo3's
 #: schedule, 5 seeds): HL-Gauss and Two-Hot learned fastest. MinAtar (50k steps, each loss at
-#: its best learning rate): MSE, with MSE on the categorical head's expected value level with
-#: it and the HL-Gauss cross-entropy behind both; no setting tried made HL-Gauss win there.
+#: its best learning rate): HL-Gauss at 3e-3 was level with MSE at 1e-3 (area +2 % [-4 %, +9 %],
+#: last window -10 % [-20 %, +1 %]), as was MSE on the categorical head's expected value; MSE,
+#: the simpler of equals, is recommended.
 RECOMMENDED_LOSS = {"cartpole": "hl_gauss", "minatar": "mse"}
 
 
@@ -88,13 +91,14 @@ def minatar_dqn_kwargs(loss: str | None = None, *, tuned: bool = True) -> dict[s
     The shared schedule: Adam at 2.5e-4, batch 32, one update every 4 environment steps, a
     target network synced every 1000 steps, epsilon annealed to 0.01 over the first 20 % of
     training, SB3's default ``gamma=0.99``, and the paper's ``[-10, 10]`` support with 51
-    bins; use with ``"CnnPolicy"`` (which picks ``MinAtarCNN``). Tuned: Adam at 1e-3 for
-    ``"hl_gauss"``, ``"mse"`` and ``"mse_categorical"``.
+    bins; use with ``"CnnPolicy"`` (which picks ``MinAtarCNN``). Tuned: Adam at 3e-3 for
+    ``"hl_gauss"``, at 1e-3 for ``"mse"`` and ``"mse_categorical"``.
 
-    The recommended loss here is ``"mse"``: at this scale (MinAtar's small CNN, 50k steps)
-    the HL-Gauss cross-entropy lost to MSE at every setting tried, and MSE on the categorical
-    head was level with scalar MSE (``benchmarks/README.md``, "Why HL-Gauss loses at small
-    scale"). ``minatar_dqn_kwargs("hl_gauss")`` is HL-Gauss's best recipe here.
+    The recommended loss here is ``"mse"``: at this scale (MinAtar's small CNN, 50k steps),
+    with each loss at its own best learning rate, HL-Gauss was level with MSE but not better,
+    and MSE on the categorical head was level with both (``benchmarks/README.md``, "Why
+    HL-Gauss loses at small scale"). ``minatar_dqn_kwargs("hl_gauss")`` is HL-Gauss's best
+    recipe here: keep its learning rate, 12x the shared schedule's and 3x MSE's.
 
     Args:
         loss: One of :data:`hlgauss_torch.sb3.LOSSES`; returned as ``loss``. Default: the
@@ -107,7 +111,7 @@ def minatar_dqn_kwargs(loss: str | None = None, *, tuned: bool = True) -> dict[s
         >>> kwargs["loss"], kwargs["train_freq"], kwargs["v_min"], kwargs["v_max"]
         ('mse', 4, -10.0, 10.0)
         >>> minatar_dqn_kwargs("hl_gauss")["learning_rate"]
-        0.001
+        0.003
     """
     schedule = dict(
         learning_rate=2.5e-4,
