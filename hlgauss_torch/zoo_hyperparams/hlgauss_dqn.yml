@@ -28,9 +28,10 @@ CartPole-v1:
 
 # MinAtar (pip install minatar; "MinAtar/..." ids are registered by HLGaussDQN): the values
 # of hlgauss_torch.sb3.minatar_dqn_kwargs(), the recommended MinAtar agent (at this scale
-# MSE at Adam 1e-3: no HL-Gauss setting beat it; see benchmarks/README.md), kept in sync with
-# it by tests/test_zoo.py, with "CnnPolicy" (MinAtarCNN) and the paper's [-10, 10] support;
-# 5M steps as in MinAtar's paper. HL-Gauss's best recipe is the same with loss hl_gauss
+# MSE at Adam 1e-3; HL-Gauss at its own best, 3e-3, was level with it, not better: see
+# benchmarks/README.md), kept in sync with it by tests/test_zoo.py, with "CnnPolicy"
+# (MinAtarCNN) and the paper's [-10, 10] support; 5M steps as in MinAtar's paper.
+# HL-Gauss's best recipe is the same with loss hl_gauss and learning_rate 3e-3
 # (minatar_dqn_kwargs("hl_gauss")).
 minatar: &minatar
   n_timesteps: !!float 5e6
