@@ -16,14 +16,17 @@ __all__ = ["cartpole_dqn_kwargs", "minatar_dqn_kwargs"]
 
 #: Per (setting, loss): what the one-factor diagnosis (``benchmarks/rl_diagnose.py``) found
 #: better than the shared schedule's value for that loss. The same learning-rate sweep
-#: (6.25e-5 to 1e-2) ran for every loss, and each gets its own best value: the largest area
-#: under the learning curve, the last window's return breaking near-ties. On MinAtar
+#: (Adam 2.5e-4, 1e-3 and 3e-3 for every loss; 1e-2 too for MSE and HL-Gauss, worse for both)
+#: ran for every loss, and each gets its own best value: the largest area under the learning
+#: curve, the last window's return breaking ties within 5 %. On MinAtar
 #: (SpaceInvaders and Breakout, 50k steps, 3 seeds) the HL-Gauss cross-entropy needs a larger
 #: step than MSE: its area rose by 19 % [14 %, 23 %] from 1e-3 to 3e-3, where MSE's was level
 #: (+2 % [-3 %, +8 %]) and its last window fell (-7 % [-13 %, -1 %]). A wider sigma did not help
-#: HL-Gauss there (see ``benchmarks/results/rl_diagnose.md``).
+#: HL-Gauss there (see ``benchmarks/results/rl_diagnose.md``). C51's cross-entropy also did
+#: best at 3e-3 (+6 % [-1 %, +14 %] over 1e-3).
 _TUNED: dict[tuple[str, str], dict[str, Any]] = {
     ("minatar", "hl_gauss"): dict(learning_rate=3e-3),
+    ("minatar", "c51"): dict(learning_rate=3e-3),
     ("minatar", "mse"): dict(learning_rate=1e-3),
     ("minatar", "mse_categorical"): dict(learning_rate=1e-3),
 }
@@ -92,7 +95,8 @@ def minatar_dqn_kwargs(loss: str | None = None, *, tuned: bool = True) -> dict[s
     target network synced every 1000 steps, epsilon annealed to 0.01 over the first 20 % of
     training, SB3's default ``gamma=0.99``, and the paper's ``[-10, 10]`` support with 51
     bins; use with ``"CnnPolicy"`` (which picks ``MinAtarCNN``). Tuned: Adam at 3e-3 for
-    ``"hl_gauss"``, at 1e-3 for ``"mse"`` and ``"mse_categorical"``.
+    the cross-entropy losses ``"hl_gauss"`` and ``"c51"``, at 1e-3 for ``"mse"`` and
+    ``"mse_categorical"``.
 
     The recommended loss here is ``"mse"``: at this scale (MinAtar's small CNN, 50k steps),
     with each loss at its own best learning rate, HL-Gauss was level with MSE but not better,
