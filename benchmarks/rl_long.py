@@ -1,11 +1,13 @@
-"""The long run: the shipped MinAtar recipes of MSE, HL-Gauss, MSE-on-categorical and C51.
+"""The long run: the shipped MinAtar recipes of MSE, HL-Gauss and C51.
 
 Each loss trains with ``minatar_dqn_kwargs(loss)``, the recipe the library recommends for it
 (the schedule every loss shares plus that loss's own tuned settings, found by the same sweep
 for every loss in ``rl_diagnose.py``), on Breakout, Asterix, Freeway and SpaceInvaders,
-3 seeds, 250k environment steps (``--steps``, ``--seeds``). Reported like ``rl_diagnose.py``:
-per game, and each loss against MSE averaged over games with 95 % stratified bootstrap CIs.
-Cost: about 10-15 minutes a run on an idle core, so 8-12 worker-hours for the 48 runs.
+5 seeds (seed-major, so 3 a game finish first), 250k environment steps (``--steps``,
+``--seeds``). Reported like ``rl_diagnose.py``: per game, and each loss against MSE averaged
+over games with 95 % stratified bootstrap CIs. Cost: a 50k-step run takes 65-80 s with two
+running side by side on this machine's two cores, so about 6-7 minutes a 250k run and
+4 worker-hours for 3 seeds (36 runs), 6-7 for 5: the largest budget of about 6 worker-hours.
 
 Run: ``python -m benchmarks.rl_long [--quick] [--workers 2]``; resumable
 (``results/rl_long/raw``), so it can be spread over sessions.
@@ -24,8 +26,14 @@ GAMES = (
     "MinAtar/Freeway-v1",
     "MinAtar/SpaceInvaders-v1",
 )
-LOSSES = ("mse", "hl_gauss", "mse_categorical", "c51")
+LOSSES = ("mse", "hl_gauss", "c51")
 STEPS = 250_000
+#: environments stepped together, with the updates per transition kept (rl_diagnose's
+#: ``n_envs``). One: rl_diagnose's ``*_vec4`` variants (4 environments, 50k steps, 3 seeds a
+#: game) were no faster on this machine (median 80 s a run against 65-80 s for one
+#: environment), and their intervals were too wide to call the curves the same (MSE's last
+#: window -14 % [-27 %, +2 %]), so the long run steps one environment, as the diagnosis did.
+N_ENVS = 1
 
 
 def tuned_overrides(loss: str) -> dict[str, Any]:
@@ -35,7 +43,12 @@ def tuned_overrides(loss: str) -> dict[str, Any]:
 
 
 VARIANTS: dict[str, tuple[str, str, dict[str, Any]]] = {
-    loss: (loss, "shipped recipe", tuned_overrides(loss)) for loss in LOSSES
+    loss: (
+        loss,
+        "shipped recipe",
+        tuned_overrides(loss) | ({"n_envs": N_ENVS} if N_ENVS > 1 else {}),
+    )
+    for loss in LOSSES
 }
 BASELINE = {loss: loss for loss in LOSSES}
 
@@ -50,6 +63,7 @@ def main(argv: list[str] | None = None) -> None:
         f"The long run: shipped MinAtar recipes, {STEPS // 1000}k steps",
         argv,
         steps=STEPS,
+        seeds=5,
         quick_variants=("mse", "hl_gauss"),
         doc=__doc__,
     )

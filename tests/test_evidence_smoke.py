@@ -127,6 +127,8 @@ def test_long_run_trains_each_loss_with_its_shipped_recipe() -> None:
 
     for loss in LOSSES:
         got_loss, cfg, _ = config(loss, False, "MinAtar/Breakout-v1", VARIANTS[loss])
+        n_envs = cfg.pop("n_envs", 1)  # if vectorised, the same updates per transition
+        cfg["train_freq"] *= n_envs
         assert {"loss": got_loss, **cfg} == minatar_dqn_kwargs(loss)
 
 
