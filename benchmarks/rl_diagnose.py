@@ -29,6 +29,7 @@ Run: ``python -m benchmarks.rl_diagnose [--quick] [--workers 2]``. Resumable: ea
 from __future__ import annotations
 
 import argparse
+import functools
 import time
 from typing import Any
 
@@ -269,12 +270,14 @@ def run_one(job: tuple[Any, ...]) -> tuple[str, dict[str, Any]]:
                     episodes.append((float(info["episode"]["r"]), t))
             return True
 
-    def make() -> Any:
+    def make(i: int = 0) -> Any:
         env = Monitor(make_env(game))
-        return env if not noise else NoisyReward(env, noise, seed)
+        # each environment draws its own noise (the first the same as a single one's)
+        return env if not noise else NoisyReward(env, noise, seed + 10_000 * i)
 
     policy = "MlpPolicy" if game.startswith("CartPole") else "CnnPolicy"
-    agent_env = make() if n_envs == 1 else DummyVecEnv([make] * n_envs)
+    makers = [functools.partial(make, i) for i in range(n_envs)]
+    agent_env = make() if n_envs == 1 else DummyVecEnv(makers)
     model = HLGaussDQN(policy, agent_env, loss=loss, seed=seed, **cfg)
     start = time.perf_counter()
     model.learn(steps, callback=Diagnose())
