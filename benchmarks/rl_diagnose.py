@@ -385,9 +385,39 @@ def summarise(
                 f"{d['terminal_q_error']:.2f} | {d['action_gap']:.3f} | {d['grad_norm']:.2f} |"
             )
         lines.append("")
-    lines += [
-        "## Factor -> effect on the area (relative to the same loss's default, mean over games)",
-        "",
+    effects: dict[str, Any] = {}
+    fams = tuple(dict.fromkeys(family(g) for g in games))
+    for fam in fams:
+        fam_games = tuple(g for g in games if family(g) == fam)
+        table, effects[fam] = _effect_table(records, reps, variants, baseline, fam_games)
+        heading = "mean over games" if len(fams) == 1 else f"{fam}, mean over its games"
+        lines += [
+            f"## Factor -> effect on the area (relative to the same loss's default, {heading})",
+            "",
+            *table,
+            "",
+        ]
+    return {"per_game": per, "effects": effects}, "\n".join(lines)
+
+
+def family(game: str) -> str:
+    """The benchmark family a game belongs to: ``MinAtar`` or ``classic control``.
+
+    Effects are averaged within a family only: a CartPole return and a MinAtar return are not
+    on one scale, and one family's result must not hide the other's.
+    """
+    return game.split("/")[0] if "/" in game else "classic control"
+
+
+def _effect_table(
+    records: list[dict[str, Any]],
+    reps: int,
+    variants: dict[str, tuple[str, str, dict[str, Any]]],
+    baseline: dict[str, str],
+    games: tuple[str, ...],
+) -> tuple[list[str], dict[str, Any]]:
+    """The factor -> effect rows over ``games`` (one family), as markdown lines and data."""
+    lines = [
         f"95 % stratified bootstrap CI over seeds ({reps} replicates), shown where both sides "
         "have at least 3 seeds a game (`seeds` is the fewest). `mse_categorical` and "
         "the HL-Gauss variants are compared with HL-Gauss's default; the last rows compare "
@@ -433,7 +463,7 @@ def summarise(
             else (lambda e: f"{e[0]:+.0%}")
         )
         lines.append(f"| {v} | {variants[v][1]} | {b} | {n} | {ci(ea)} | {ci(ef)} |")
-    return {"per_game": per, "effects": effects}, "\n".join(lines) + "\n"
+    return lines, effects
 
 
 def plot(
