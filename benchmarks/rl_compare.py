@@ -190,70 +190,74 @@ def _aggregate(
     seeds: int,
     reps: int,
     family: str,
+    losses: tuple[str, ...] = LOSSES,
+    metrics: tuple[tuple[str, str, str], ...] = (
+        ("final_return", "final", "final return"),
+        ("auc", "auc", "AUC"),
+    ),
+    against: str = "hl_gauss",
+    key: str = "loss",
 ) -> tuple[dict[str, Any], list[str]]:
-    """IQM and probability of improvement over one benchmark family's games."""
+    """IQM and probability of improvement over one benchmark family's games.
+
+    Each run's ``metrics`` (record field, key in the output, name in the table) are min-max
+    normalised per game: 0 = the random policy's return, 1 = the best run of any of ``losses``
+    on that game. Games where some loss has fewer than ``seeds`` runs are left out. ``key`` is
+    the record field that names the loss (a sweep's ``variant``); ``against`` is compared with
+    every other loss.
+    """
     lines: list[str] = []
     complete = [
         g
         for g in games
-        if all(
-            sum(1 for r in records if r["game"] == g and r["loss"] == lo) == seeds for lo in LOSSES
-        )
+        if all(sum(1 for r in records if r["game"] == g and r[key] == lo) == seeds for lo in losses)
     ]
     agg: dict[str, Any] = {"games": complete}
-    if complete:
-        best = {g: max(r["final_return"] for r in records if r["game"] == g) for g in complete}
+    if not complete:
+        return agg, lines
+    ours = [r for r in records if r["game"] in complete and r[key] in losses]
 
-        def scores(lo: str, metric: str = "final_return") -> np.ndarray:
-            cols = []
-            for g in complete:
-                v = sorted(
-                    (r["seed"], r[metric]) for r in records if r["game"] == g and r["loss"] == lo
-                )
-                hi = (
-                    best[g]
-                    if metric == "final_return"
-                    else max(r[metric] for r in records if r["game"] == g)
-                )
-                cols.append([(x - randoms[g]) / max(hi - randoms[g], 1e-8) for _, x in v])
-            return np.array(cols).T
+    def scores(lo: str, metric: str) -> np.ndarray:
+        cols = []
+        for g in complete:
+            v = sorted((r["seed"], r[metric]) for r in ours if r["game"] == g and r[key] == lo)
+            hi = max(r[metric] for r in ours if r["game"] == g)
+            cols.append([(x - randoms[g]) / max(hi - randoms[g], 1e-8) for _, x in v])
+        return np.array(cols).T
 
-        lines += [
-            f"## Aggregate: {family}",
-            "",
-            f"Min-max normalised (0 = random policy, 1 = best run on the game), "
-            f"{len(complete)} games × {seeds} seeds; IQM with 95 % stratified bootstrap CI.",
-            "",
-            "| loss | IQM final return | IQM AUC |",
-            "|---|---|---|",
+    names = [m[2] for m in metrics]
+    lines += [
+        f"## Aggregate: {family}",
+        "",
+        f"Min-max normalised (0 = random policy, 1 = best run on the game), "
+        f"{len(complete)} games × {seeds} seeds; IQM with 95 % stratified bootstrap CI.",
+        "",
+        "| loss | " + " | ".join(f"IQM {n}" for n in names) + " |",
+        "|---|" + "---|" * len(metrics),
+    ]
+    fmt = "{0:.3f} [{1:.3f}, {2:.3f}]"
+    for lo in losses:
+        ests = [stratified_bootstrap_ci(iqm, scores(lo, m), reps=reps) for m, _, _ in metrics]
+        agg[lo] = {f"iqm_{k}": e for (_, k, _), e in zip(metrics, ests)}
+        lines.append(f"| {lo} | " + " | ".join(fmt.format(*e) for e in ests) + " |")
+    lines += [
+        "",
+        "| comparison | " + " | ".join(f"P(X > Y), {n}" for n in names) + " |",
+        "|---|" + "---|" * len(metrics),
+    ]
+    for y in losses:
+        if y == against:
+            continue
+        ests = [
+            stratified_bootstrap_ci(
+                probability_of_improvement, scores(against, m), scores(y, m), reps=reps
+            )
+            for m, _, _ in metrics
         ]
-        for lo in LOSSES:
-            f_est = stratified_bootstrap_ci(iqm, scores(lo), reps=reps)
-            a_est = stratified_bootstrap_ci(iqm, scores(lo, "auc"), reps=reps)
-            agg[lo] = {"iqm_final": f_est, "iqm_auc": a_est}
-            lines.append(
-                f"| {lo} | {f_est[0]:.3f} [{f_est[1]:.3f}, {f_est[2]:.3f}] | "
-                f"{a_est[0]:.3f} [{a_est[1]:.3f}, {a_est[2]:.3f}] |"
-            )
-        lines += ["", "| comparison | P(X > Y), final return | P(X > Y), AUC |", "|---|---|---|"]
-        for x, y in (
-            ("hl_gauss", "mse"),
-            ("hl_gauss", "huber"),
-            ("hl_gauss", "two_hot"),
-            ("hl_gauss", "c51"),
-        ):
-            pf = stratified_bootstrap_ci(
-                probability_of_improvement, scores(x), scores(y), reps=reps
-            )
-            pa = stratified_bootstrap_ci(
-                probability_of_improvement, scores(x, "auc"), scores(y, "auc"), reps=reps
-            )
-            agg[f"poi_{x}_vs_{y}"] = {"final": pf, "auc": pa}
-            lines.append(
-                f"| {x} > {y} | {pf[0]:.2f} [{pf[1]:.2f}, {pf[2]:.2f}] | "
-                f"{pa[0]:.2f} [{pa[1]:.2f}, {pa[2]:.2f}] |"
-            )
-        lines.append("")
+        agg[f"poi_{against}_vs_{y}"] = {k: e for (_, k, _), e in zip(metrics, ests)}
+        cells = " | ".join(f"{e[0]:.2f} [{e[1]:.2f}, {e[2]:.2f}]" for e in ests)
+        lines.append(f"| {against} > {y} | {cells} |")
+    lines.append("")
     return agg, lines
 
 

@@ -543,6 +543,53 @@ def _reuse_runs(
     return left
 
 
+def aggregate_losses(
+    records: list[dict[str, Any]],
+    baseline: dict[str, str],
+    games: tuple[str, ...],
+    quick: bool,
+    reps: int,
+) -> tuple[dict[str, Any], list[str]]:
+    """Per family, IQM and probability of improvement of each loss's default variant.
+
+    Uses the seeds every default has finished on every game of the family (seed-major sweeps
+    finish whole seeds first), so an unfinished sweep still compares like with like.
+    """
+    from benchmarks.rl_compare import _aggregate, random_score
+
+    defaults = tuple(dict.fromkeys(baseline.values()))
+    randoms = {g: random_score(g, 3 if quick else 20) for g in games}
+    out: dict[str, Any] = {"random_scores": randoms}
+    lines: list[str] = []
+    for fam in dict.fromkeys(family(g) for g in games):
+        fam_games = tuple(g for g in games if family(g) == fam)
+        done = {
+            (g, v): {r["seed"] for r in records if r["game"] == g and r["variant"] == v}
+            for g in fam_games
+            for v in defaults
+        }
+        seeds = 0
+        while all(seeds in s for s in done.values()):
+            seeds += 1
+        if seeds == 0:
+            continue
+        runs = [r for r in records if r["seed"] < seeds]
+        out[fam], text = _aggregate(
+            runs,
+            fam_games,
+            randoms,
+            seeds,
+            reps,
+            fam,
+            losses=defaults,
+            metrics=(("area", "area", "area"), ("final_window", "final", "last window")),
+            against="hl_gauss",
+            key="variant",
+        )
+        lines += text
+    return out, lines
+
+
 def sweep(
     name: str,
     variants: dict[str, Spec],
@@ -556,6 +603,7 @@ def sweep(
     steps: int | None = None,
     doc: str = __doc__,
     reuse: tuple[str, ...] = (),
+    aggregate: bool = False,
 ) -> None:
     """Command line of a one-factor sweep: runs the missing (game, variant, seed), then reports.
 
@@ -563,7 +611,9 @@ def sweep(
     results go to ``results/<name>.{json,md,png}`` (``<name>_quick`` in quick mode). A missing
     run that one of the sweeps named in ``reuse`` already made with exactly the same game, seed,
     step budget, loss and settings is copied from there (its record says ``reused_from``)
-    instead of being trained again.
+    instead of being trained again. With ``aggregate`` the report adds, per benchmark family,
+    the IQM of normalised area and last window of each loss's default and the probability
+    that HL-Gauss's beats each other's (``aggregate_losses``).
     """
     ap = argparse.ArgumentParser(description=doc.split("\n")[0])
     ap.add_argument("--quick", action="store_true")
@@ -608,6 +658,11 @@ def sweep(
         games=games,
         title=title,
     )
+    if aggregate:
+        reps = 200 if quick else BOOTSTRAP_REPS
+        ran = {k: v for k, v in baseline.items() if v in chosen}
+        summary["aggregate"], lines = aggregate_losses(records, ran, games, quick, reps)
+        table += "\n".join(lines)
     payload = {
         "config": {
             "games": games,

@@ -66,6 +66,7 @@ def main(argv: list[str] | None = None) -> None:
         seeds=5,
         quick_variants=("mse", "hl_gauss"),
         doc=__doc__,
+        aggregate=True,
     )
 
 

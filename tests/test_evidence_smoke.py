@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -156,3 +157,62 @@ def test_vectorised_run_logs_episodes_at_their_global_step() -> None:
     assert ends == sorted(ends) and 0 < ends[-1] <= 600 and ends[0] % 4 == 0
     assert len(rec["episode_returns"]) == len(ends) > 4
     assert rec["hyperparameters"]["n_envs"] == "4"
+
+
+def _fake_runs(areas: dict[tuple[str, str], list[float]]) -> list[dict]:
+    return [
+        {"game": g, "variant": v, "seed": s, "area": a, "final_window": a, "diagnostics": []}
+        for (g, v), xs in areas.items()
+        for s, a in enumerate(xs)
+    ]
+
+
+def test_sweep_effects_are_averaged_within_a_benchmark_family_only() -> None:
+    pytest.importorskip("gymnasium")
+    from benchmarks.rl_diagnose import summarise
+
+    games = ("CartPole-v1", "MinAtar/Breakout-v1", "MinAtar/Asterix-v1")
+    variants = {"mse": ("mse", "default", {}), "hl_gauss": ("hl_gauss", "default", {})}
+    records = _fake_runs(
+        {
+            ("CartPole-v1", "mse"): [100.0, 100.0, 100.0],
+            ("CartPole-v1", "hl_gauss"): [300.0, 300.0, 300.0],
+            ("MinAtar/Breakout-v1", "mse"): [2.0, 2.0, 2.0],
+            ("MinAtar/Breakout-v1", "hl_gauss"): [3.0, 3.0, 3.0],
+            ("MinAtar/Asterix-v1", "mse"): [4.0, 4.0, 4.0],
+            ("MinAtar/Asterix-v1", "hl_gauss"): [3.0, 3.0, 3.0],
+        }
+    )
+    baseline = {"mse": "mse", "hl_gauss": "hl_gauss"}
+    summary, table = summarise(records, 50, variants, baseline, games, "t")
+    effects = summary["effects"]
+    assert set(effects) == {"classic control", "MinAtar"}
+    # CartPole +200 %, MinAtar (+50 % - 25 %) / 2: a mean over all three would be +75 %
+    assert effects["classic control"]["hl_gauss_vs_mse"]["area"][0] == pytest.approx(2.0)
+    assert effects["MinAtar"]["hl_gauss_vs_mse"]["area"][0] == pytest.approx(0.125)
+    assert "MinAtar, mean over its games" in table
+
+
+def test_loss_aggregate_uses_the_seeds_every_loss_finished(monkeypatch) -> None:
+    pytest.importorskip("gymnasium")
+    from benchmarks import rl_compare
+    from benchmarks.rl_diagnose import aggregate_losses
+
+    monkeypatch.setattr(rl_compare, "random_score", lambda game, episodes: 0.0)
+    games = ("MinAtar/Breakout-v1", "MinAtar/Asterix-v1")
+    records = _fake_runs(
+        {
+            ("MinAtar/Breakout-v1", "mse"): [2.0, 1.0, 9.0],
+            ("MinAtar/Breakout-v1", "hl_gauss"): [3.0, 4.0],  # its third seed is unfinished
+            ("MinAtar/Asterix-v1", "mse"): [2.0, 2.0, 9.0],
+            ("MinAtar/Asterix-v1", "hl_gauss"): [1.0, 1.0, 1.0],
+        }
+    )
+    out, lines = aggregate_losses(records, {"mse": "mse", "hl_gauss": "hl_gauss"}, games, True, 50)
+    agg = out["MinAtar"]
+    # two seeds: Breakout's hl_gauss beats both mse runs, Asterix's loses to both
+    assert agg["poi_hl_gauss_vs_mse"]["area"][0] == pytest.approx(0.5)
+    # normalised by the best run of the two seeds (4 on Breakout, 2 on Asterix), not by 9:
+    # scores 0.75, 1, 0.5, 0.5, whose interquartile mean is that of the middle two
+    assert agg["hl_gauss"]["iqm_area"][0] == pytest.approx(np.mean([0.5, 0.75]))
+    assert any("2 games × 2 seeds" in line for line in lines)
