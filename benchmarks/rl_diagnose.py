@@ -662,7 +662,7 @@ def sweep(
         reps = 200 if quick else BOOTSTRAP_REPS
         ran = {k: v for k, v in baseline.items() if v in chosen}
         summary["aggregate"], lines = aggregate_losses(records, ran, games, quick, reps)
-        table += "\n".join(lines)
+        table += "\n" + "\n".join(lines)
     payload = {
         "config": {
             "games": games,
