@@ -282,6 +282,19 @@ def run_one(job: tuple[Any, ...]) -> tuple[str, dict[str, Any]]:
     start = time.perf_counter()
     model.learn(steps, callback=Diagnose())
     wall = time.perf_counter() - start
+    # how often the TD targets left the support: the train() calls where more than 1 % of
+    # them did (what OutOfSupportWarning counts) and the range they spanned
+    monitor = getattr(model, "_out_of_support", None)
+    support = (
+        {}
+        if monitor is None or loss in ("mse", "huber")
+        else {
+            "calls_over_1pct": monitor.offending_calls,
+            "updates": model._n_updates,
+            "target_range": list(monitor.target_range),
+            "support": [model.v_min, model.v_max],
+        }
+    )
     returns = [r for r, _ in episodes]
     ends = [t for _, t in episodes]
     if n_envs > 1:
@@ -297,6 +310,7 @@ def run_one(job: tuple[Any, ...]) -> tuple[str, dict[str, Any]]:
         factor=spec[1],
         seed=seed,
         diagnostics=diag,
+        out_of_support=support,
         wall_s=wall,
         hyperparameters={k: str(v) for k, v in cfg.items()} | {"overrides": str(spec[2])},
     )
