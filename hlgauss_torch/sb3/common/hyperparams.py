@@ -104,6 +104,13 @@ def minatar_dqn_kwargs(loss: str | None = None, *, tuned: bool = True) -> dict[s
     HL-Gauss loses at small scale"). ``minatar_dqn_kwargs("hl_gauss")`` is HL-Gauss's best
     recipe here: keep its learning rate, 12x the shared schedule's and 3x MSE's.
 
+    Tested at 250k steps on four MinAtar games too (``benchmarks/rl_long.py``): HL-Gauss
+    stayed level with MSE; C51 at 3e-3 fell far behind on Asterix and Freeway, so its
+    learning rate (picked on two games at 50k steps) is the least supported setting here.
+    From about 70k steps on the values reach the top of the ``[-10, 10]`` support in many
+    runs (:class:`~hlgauss_torch.sb3.OutOfSupportWarning`): for long runs raise ``v_max`` to
+    cover the returns (a wider support is not yet measured here).
+
     Args:
         loss: One of :data:`hlgauss_torch.sb3.LOSSES`; returned as ``loss``. Default: the
             recommended one here, ``"mse"``.
