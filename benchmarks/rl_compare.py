@@ -177,13 +177,13 @@ def summarise(
     agg: dict[str, Any] = {"random_scores": randoms}
     for family, members in FAMILIES.items():
         fam = tuple(g for g in members if g in games)
-        block, text = _aggregate(records, fam, randoms, seeds, reps, family)
+        block, text = family_aggregate(records, fam, randoms, seeds, reps, family)
         agg[family] = block
         lines += text
     return {"per_game": per_game, "aggregate": agg}, "\n".join(lines) + "\n"
 
 
-def _aggregate(
+def family_aggregate(
     records: list[dict[str, Any]],
     games: tuple[str, ...],
     randoms: dict[str, float],

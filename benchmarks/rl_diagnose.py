@@ -569,7 +569,7 @@ def aggregate_losses(
     Uses the seeds every default has finished on every game of the family (seed-major sweeps
     finish whole seeds first), so an unfinished sweep still compares like with like.
     """
-    from benchmarks.rl_compare import _aggregate, random_score
+    from benchmarks.rl_compare import family_aggregate, random_score
 
     defaults = tuple(dict.fromkeys(baseline.values()))
     randoms = {g: random_score(g, 3 if quick else 20) for g in games}
@@ -588,7 +588,7 @@ def aggregate_losses(
         if seeds == 0:
             continue
         runs = [r for r in records if r["seed"] < seeds]
-        out[fam], text = _aggregate(
+        out[fam], text = family_aggregate(
             runs,
             fam_games,
             randoms,
