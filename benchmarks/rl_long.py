@@ -8,6 +8,7 @@ for every loss in ``rl_diagnose.py``), on Breakout, Asterix, Freeway and SpaceIn
 over games with 95 % stratified bootstrap CIs. Cost: a 50k-step run takes 65-80 s with two
 running side by side on this machine's two cores, so about 6-7 minutes a 250k run and
 4 worker-hours for 3 seeds (36 runs), 6-7 for 5: the largest budget of about 6 worker-hours.
+Two leads the long run raised are variants against their loss's recipe (``VARIANTS``).
 
 Run: ``python -m benchmarks.rl_long [--quick] [--workers 2]``; resumable
 (``results/rl_long/raw``), so it can be spread over sessions.
@@ -49,6 +50,18 @@ VARIANTS: dict[str, tuple[str, str, dict[str, Any]]] = {
         tuned_overrides(loss) | ({"n_envs": N_ENVS} if N_ENVS > 1 else {}),
     )
     for loss in LOSSES
+}
+#: two leads the 3-seed long run raised, each one factor against its loss's shipped recipe:
+#: C51's learning rate (its 3e-3 was chosen on two games at 50k steps) and a support that
+#: covers the long run's TD targets, which left ``[-10, 10]`` from about 70k steps. The wider
+#: support keeps the bin width (30 / 76 bins, about 0.4, as 20 / 51), so ``sigma_ratio``
+#: and the head's resolution stay the same and only the range changes.
+WIDE_SUPPORT = {"v_max": 20.0, "num_bins": 76}
+WIDE = "support [-10, 20]"
+VARIANTS |= {
+    "c51_lr1e-3": ("c51", "learning rate", tuned_overrides("c51") | {"learning_rate": 1e-3}),
+    "hl_gauss_vmax20": ("hl_gauss", WIDE, tuned_overrides("hl_gauss") | WIDE_SUPPORT),
+    "c51_vmax20": ("c51", WIDE, tuned_overrides("c51") | WIDE_SUPPORT),
 }
 BASELINE = {loss: loss for loss in LOSSES}
 
