@@ -363,8 +363,13 @@ def summarise(
     games: tuple[str, ...] = GAMES,
     title: str = "Why HL-Gauss loses at small scale: one-factor diagnosis (MinAtar, DQN)",
     window: int = WINDOW,
+    extra_pairs: tuple[tuple[str, str], ...] = (),
 ) -> tuple[dict[str, Any], str]:
-    """Per-game table of every variant and the factor -> effect table, as data and markdown."""
+    """Per-game table of every variant and the factor -> effect table, as data and markdown.
+
+    ``extra_pairs`` are ``(variant, compared with)`` rows added to the effect table, e.g. a
+    combination of factors against MSE at its best.
+    """
     games = tuple(g for g in games if any(r["game"] == g for r in records))
     lines = [
         f"# {title}",
@@ -403,7 +408,9 @@ def summarise(
     fams = tuple(dict.fromkeys(family(g) for g in games))
     for fam in fams:
         fam_games = tuple(g for g in games if family(g) == fam)
-        table, effects[fam] = _effect_table(records, reps, variants, baseline, fam_games)
+        table, effects[fam] = _effect_table(
+            records, reps, variants, baseline, fam_games, extra_pairs
+        )
         heading = "mean over games" if len(fams) == 1 else f"{fam}, mean over its games"
         lines += [
             f"## Factor -> effect on the area (relative to the same loss's default, {heading})",
@@ -429,6 +436,7 @@ def _effect_table(
     variants: dict[str, tuple[str, str, dict[str, Any]]],
     baseline: dict[str, str],
     games: tuple[str, ...],
+    extra_pairs: tuple[tuple[str, str], ...] = (),
 ) -> tuple[list[str], dict[str, Any]]:
     """The factor -> effect rows over ``games`` (one family), as markdown lines and data."""
     lines = [
@@ -460,6 +468,7 @@ def _effect_table(
         twins = [m for m, sp in variants.items() if sp[0] == "mse" and sp[1:] == (factor, over)]
         if loss != "mse" and twins and v not in baseline.values():
             pairs.append((v, twins[0]))
+    pairs += [(v, b) for v, b in extra_pairs if v in variants and b in variants]
     for v, b in dict.fromkeys(pairs):
         if not runs_of(v, "area") or not runs_of(b, "area"):
             continue

@@ -4,7 +4,9 @@ The agent is ``examples/05_plain_pytorch_dqn.py``'s ``train()`` (Adam 2.5e-4, ba
 update every 10 steps, target copied every 500 steps, 50k steps, 10k-step warm-up, epsilon
 decayed over half the run), so what is measured here is exactly what that example ships. Each
 variant changes one setting for one loss; MSE gets the same learning-rate, Adam-eps and
-target-sync sweep as HL-Gauss. 5 seeds per variant. Diagnostics as in ``rl_diagnose.py``,
+target-sync sweep as HL-Gauss. Two more variants combine the two settings that helped HL-Gauss
+most (learning rate 1e-3, sigma 2 or 4 bins) and are compared with MSE at its best learning
+rate too. 5 seeds per variant. Diagnostics as in ``rl_diagnose.py``,
 on the training minibatch every ``DIAG_EVERY`` steps.
 
 Run: ``python -m benchmarks.rl_diagnose_cartpole [--quick] [--workers 2]``. Resumable: each
@@ -35,6 +37,7 @@ VARIANTS: dict[str, tuple[str, str, dict[str, Any]]] = {
     "mse": ("mse", "default", {}),
     "mse_lr6.25e-5": ("mse", "learning rate", {"learning_rate": 6.25e-5}),
     "mse_lr1e-3": ("mse", "learning rate", {"learning_rate": 1e-3}),
+    "mse_lr3e-3": ("mse", "learning rate", {"learning_rate": 3e-3}),
     "mse_eps3.125e-4": ("mse", "Adam eps", {"adam_eps": 3.125e-4}),
     "mse_sync100": ("mse", "target sync", {"target_every": 100}),
     "hl_gauss": ("hl_gauss", "default", {}),
@@ -44,11 +47,29 @@ VARIANTS: dict[str, tuple[str, str, dict[str, Any]]] = {
     "hl_gauss_sigma4": ("hl_gauss", "sigma / bin width", {"sigma_ratio": 4.0}),
     "hl_gauss_lr6.25e-5": ("hl_gauss", "learning rate", {"learning_rate": 6.25e-5}),
     "hl_gauss_lr1e-3": ("hl_gauss", "learning rate", {"learning_rate": 1e-3}),
+    "hl_gauss_lr3e-3": ("hl_gauss", "learning rate", {"learning_rate": 3e-3}),
     "hl_gauss_eps3.125e-4": ("hl_gauss", "Adam eps", {"adam_eps": 3.125e-4}),
     "hl_gauss_sync100": ("hl_gauss", "target sync", {"target_every": 100}),
     "mse_categorical": ("mse_categorical", "representation vs loss", {}),
+    # the two factors that helped HL-Gauss most here, together
+    "hl_gauss_lr1e-3_sigma2": (
+        "hl_gauss",
+        "learning rate 1e-3 + sigma 2",
+        {"learning_rate": 1e-3, "sigma_ratio": 2.0},
+    ),
+    "hl_gauss_lr1e-3_sigma4": (
+        "hl_gauss",
+        "learning rate 1e-3 + sigma 4",
+        {"learning_rate": 1e-3, "sigma_ratio": 4.0},
+    ),
 }
 BASELINE = {"mse": "mse", "hl_gauss": "hl_gauss", "mse_categorical": "hl_gauss"}
+#: each combination against MSE at its best learning rate and against HL-Gauss at the same rate
+EXTRA_PAIRS = tuple(
+    (v, b)
+    for v in ("hl_gauss_lr1e-3_sigma2", "hl_gauss_lr1e-3_sigma4")
+    for b in ("mse_lr1e-3", "hl_gauss_lr1e-3")
+)
 
 
 def load_example() -> ModuleType:
@@ -145,6 +166,7 @@ def main(argv: list[str] | None = None) -> None:
         games=(GAME,),
         title="The single-file CartPole DQN (examples/05): one-factor diagnosis",
         window=WINDOW,
+        extra_pairs=EXTRA_PAIRS,
     )
     payload = {
         "config": {

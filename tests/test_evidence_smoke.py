@@ -193,6 +193,37 @@ def test_sweep_effects_are_averaged_within_a_benchmark_family_only() -> None:
     assert "MinAtar, mean over its games" in table
 
 
+def test_sweep_reports_the_extra_pairs_it_is_given() -> None:
+    pytest.importorskip("gymnasium")
+    from benchmarks.rl_diagnose import summarise
+
+    variants = {
+        "mse": ("mse", "default", {}),
+        "mse_lr1e-3": ("mse", "learning rate", {"learning_rate": 1e-3}),
+        "hl_gauss": ("hl_gauss", "default", {}),
+        "hl_gauss_combo": ("hl_gauss", "lr + sigma", {"learning_rate": 1e-3, "sigma_ratio": 2}),
+    }
+    records = _fake_runs(
+        {
+            ("CartPole-v1", "mse"): [100.0] * 3,
+            ("CartPole-v1", "mse_lr1e-3"): [200.0] * 3,
+            ("CartPole-v1", "hl_gauss"): [50.0] * 3,
+            ("CartPole-v1", "hl_gauss_combo"): [300.0] * 3,
+        }
+    )
+    baseline = {"mse": "mse", "hl_gauss": "hl_gauss"}
+    pairs = (("hl_gauss_combo", "mse_lr1e-3"), ("absent", "mse"))
+    summary, table = summarise(
+        records, 50, variants, baseline, ("CartPole-v1",), "t", extra_pairs=pairs
+    )
+    effects = summary["effects"]["classic control"]
+    assert effects["hl_gauss_combo_vs_hl_gauss"]["area"][0] == pytest.approx(5.0)
+    # no MSE twin has the same settings: only the extra pair compares it with MSE at its best
+    assert effects["hl_gauss_combo_vs_mse_lr1e-3"]["area"][0] == pytest.approx(0.5)
+    assert "absent_vs_mse" not in effects
+    assert "| hl_gauss_combo | lr + sigma | mse_lr1e-3 | 3 | +50%" in table
+
+
 def test_loss_aggregate_uses_the_seeds_every_loss_finished(monkeypatch) -> None:
     pytest.importorskip("gymnasium")
     from benchmarks import rl_compare
