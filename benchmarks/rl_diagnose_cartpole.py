@@ -51,6 +51,7 @@ VARIANTS: dict[str, tuple[str, str, dict[str, Any]]] = {
     "hl_gauss_eps3.125e-4": ("hl_gauss", "Adam eps", {"adam_eps": 3.125e-4}),
     "hl_gauss_sync100": ("hl_gauss", "target sync", {"target_every": 100}),
     "mse_categorical": ("mse_categorical", "representation vs loss", {}),
+    "mse_categorical_lr1e-3": ("mse_categorical", "learning rate", {"learning_rate": 1e-3}),
     # the two factors that helped HL-Gauss most here, together
     "hl_gauss_lr1e-3_sigma2": (
         "hl_gauss",
