@@ -65,11 +65,15 @@ VARIANTS: dict[str, tuple[str, str, dict[str, Any]]] = {
     ),
 }
 BASELINE = {"mse": "mse", "hl_gauss": "hl_gauss", "mse_categorical": "hl_gauss"}
-#: each combination against MSE at its best learning rate and against HL-Gauss at the same rate
-EXTRA_PAIRS = tuple(
-    (v, b)
-    for v in ("hl_gauss_lr1e-3_sigma2", "hl_gauss_lr1e-3_sigma4")
-    for b in ("mse_lr1e-3", "hl_gauss_lr1e-3")
+#: each combination against MSE at its best learning rate and against HL-Gauss at the same
+#: rate; and mse_categorical at its best (2.5e-4) against MSE at its best
+EXTRA_PAIRS = (
+    *(
+        (v, b)
+        for v in ("hl_gauss_lr1e-3_sigma2", "hl_gauss_lr1e-3_sigma4")
+        for b in ("mse_lr1e-3", "hl_gauss_lr1e-3")
+    ),
+    ("mse_categorical", "mse_lr1e-3"),
 )
 
 

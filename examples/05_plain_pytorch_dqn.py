@@ -17,11 +17,14 @@
 # hl_gauss --seed 0`) or as this notebook; `HLGAUSS_QUICK=1` shrinks it to a smoke test.
 # `benchmarks/rl_diagnose_cartpole.py` runs this same `train()` over seeds and settings.
 #
-# **Measured on this agent** (`benchmarks/README.md`, 2 seeds, 50k steps): with the settings
-# below HL-Gauss learns later than MSE, as a new user found. What helped HL-Gauss here:
-# `sigma_ratio=2` to 4 (about 2x the area), `padded=True` (+55 %), a 4x learning rate;
-# what did not: Adam eps 3.125e-4, starting the head at 0. `loss="mse_categorical"` (the same
-# head, MSE on its expected value) did best of all.
+# **Measured on this agent** (`benchmarks/README.md`, 5 seeds, 50k steps): with the settings
+# below HL-Gauss learns later than MSE, as a new user found (area -49 %). The cause is the
+# learning rate: the cross-entropy's gradient is bounded, so 2.5e-4, tuned for MSE, is too
+# small for it. At `learning_rate=1e-3`, the best of the same sweep for both losses, HL-Gauss
+# is level with MSE at 1e-3 (area -8 % [-26 %, +17 %]), not ahead. `sigma_ratio=2` to 4
+# also helps at 2.5e-4 (+59 % to +89 %) but adds nothing once the learning rate is raised;
+# `padded=True` (+21 % [-9 %, +51 %]), Adam eps 3.125e-4 and starting the head at 0 did not
+# help. `loss="mse_categorical"` (the same head, MSE on its expected value) learns like MSE.
 
 # %%
 import argparse

@@ -107,8 +107,9 @@ class HLGaussDQN(DQN):
     reward bounds with :func:`hlgauss_torch.support.return_range` (e.g. ``(0, 100)`` for
     CartPole at ``gamma=0.99``). HL-Gauss reads values within about ``sigma`` of the ends out
     with a bias towards the inside; widening the range with
-    :func:`hlgauss_torch.support.padded_range` removes it and is optional (it helped a
-    single-file CartPole DQN; the rl-zoo3 CartPole recipe won without it).
+    :func:`hlgauss_torch.support.padded_range` removes it and is optional (its effect on a
+    single-file CartPole DQN and on MinAtar was within the noise; the rl-zoo3 CartPole
+    recipe won without it).
 
     Logged under ``train/`` (one device sync per :meth:`train` call, none per gradient step):
     ``loss``, ``n_updates``, ``target_out_of_support`` (fraction of TD targets outside
