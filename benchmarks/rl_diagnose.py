@@ -627,6 +627,7 @@ def sweep(
     doc: str = __doc__,
     reuse: tuple[str, ...] = (),
     aggregate: bool = False,
+    extra_pairs: tuple[tuple[str, str], ...] = (),
 ) -> None:
     """Command line of a one-factor sweep: runs the missing (game, variant, seed), then reports.
 
@@ -636,7 +637,8 @@ def sweep(
     step budget, loss and settings is copied from there (its record says ``reused_from``)
     instead of being trained again. With ``aggregate`` the report adds, per benchmark family,
     the IQM of normalised area and last window of each loss's default and the probability
-    that HL-Gauss's beats each other's (``aggregate_losses``).
+    that HL-Gauss's beats each other's (``aggregate_losses``). ``extra_pairs`` are
+    ``(variant, compared with)`` rows added to the effect table (:func:`summarise`).
     """
     ap = argparse.ArgumentParser(description=doc.split("\n")[0])
     ap.add_argument("--quick", action="store_true")
@@ -680,6 +682,7 @@ def sweep(
         baseline=baseline,
         games=games,
         title=title,
+        extra_pairs=extra_pairs,
     )
     if aggregate:
         reps = 200 if quick else BOOTSTRAP_REPS

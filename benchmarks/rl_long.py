@@ -64,6 +64,8 @@ VARIANTS |= {
     "c51_vmax20": ("c51", WIDE, tuned_overrides("c51") | WIDE_SUPPORT),
 }
 BASELINE = {loss: loss for loss in LOSSES}
+#: the leads against MSE's recipe too, since no MSE variant changes the same setting
+EXTRA_PAIRS = tuple((v, "mse") for v in ("c51_lr1e-3", "hl_gauss_vmax20", "c51_vmax20"))
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -80,6 +82,7 @@ def main(argv: list[str] | None = None) -> None:
         quick_variants=("mse", "hl_gauss"),
         doc=__doc__,
         aggregate=True,
+        extra_pairs=EXTRA_PAIRS,
     )
 
 
