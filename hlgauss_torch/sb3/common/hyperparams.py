@@ -104,12 +104,14 @@ def minatar_dqn_kwargs(loss: str | None = None, *, tuned: bool = True) -> dict[s
     HL-Gauss loses at small scale"). ``minatar_dqn_kwargs("hl_gauss")`` is HL-Gauss's best
     recipe here: keep its learning rate, 12x the shared schedule's and 3x MSE's.
 
-    Tested at 250k steps on four MinAtar games too (``benchmarks/rl_long.py``): HL-Gauss
-    stayed level with MSE; C51 at 3e-3 fell far behind on Asterix and Freeway, so its
-    learning rate (picked on two games at 50k steps) is the least supported setting here.
-    From about 70k steps on the values reach the top of the ``[-10, 10]`` support in many
-    runs (:class:`~hlgauss_torch.sb3.OutOfSupportWarning`): for long runs raise ``v_max`` to
-    cover the returns (a wider support is not yet measured here).
+    Tested at 250k steps on four MinAtar games too (``benchmarks/rl_long.py``, 3 seeds):
+    HL-Gauss stayed level with MSE; C51 at 3e-3 fell far behind on Asterix and Freeway. For
+    runs that long pass ``learning_rate=1e-3`` with ``"c51"`` (area +41 % [+32 %, +53 %]
+    over 3e-3, still behind MSE); the recipe keeps 3e-3 because every loss's learning rate
+    was chosen by the same 50k-step sweep. From about 70k steps on the targets outgrow
+    ``[-10, 10]`` (:class:`~hlgauss_torch.sb3.OutOfSupportWarning`); ``v_max=20.0,
+    num_bins=76`` (the same bin width) covered them and raised HL-Gauss's area by 8 %
+    [+3 %, +15 %].
 
     Args:
         loss: One of :data:`hlgauss_torch.sb3.LOSSES`; returned as ``loss``. Default: the
