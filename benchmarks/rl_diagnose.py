@@ -441,9 +441,11 @@ def _effect_table(
     """The factor -> effect rows over ``games`` (one family), as markdown lines and data."""
     lines = [
         f"95 % stratified bootstrap CI over seeds ({reps} replicates), shown where both sides "
-        "have at least 3 seeds a game (`seeds` is the fewest). `mse_categorical` and "
-        "the HL-Gauss variants are compared with HL-Gauss's default; the last rows compare "
-        "each loss's default with MSE's.",
+        "have at least 3 seeds a game (`seeds` is the fewest). `compared with` names each "
+        "row's reference: for a variant, its own loss's default; for each loss's default "
+        "and `mse_categorical`, MSE's default; for a variant whose change MSE also ran, "
+        "that MSE variant; last, the pairs the sweep adds (e.g. a loss at its best against "
+        "MSE at its best).",
         "",
         "| variant | factor | compared with | seeds | effect on area | effect on final window |",
         "|---|---|---|---:|---:|---:|",
