@@ -54,8 +54,9 @@ def fit(
     model = nn.Sequential(
         nn.Linear(x.shape[1], 128), nn.ReLU(), nn.Linear(128, 128), nn.ReLU(), nn.Linear(128, out)
     )
+    loss_fn: HLGaussLoss | TwoHotLoss | C51Loss | None
     if method == "hl_gauss":
-        loss_fn: nn.Module | None = HLGaussLoss(*v_range, num_bins, sigma_ratio=sigma_ratio)
+        loss_fn = HLGaussLoss(*v_range, num_bins, sigma_ratio=sigma_ratio)
     elif method == "two_hot":
         loss_fn = TwoHotLoss(*v_range, num_bins)
     elif method == "mse_categorical":  # MSE on the expected value of a softmax head (§5.1.1)
@@ -66,7 +67,7 @@ def fit(
 
     def predict(inp: torch.Tensor) -> torch.Tensor:
         o = model(inp)
-        return o.squeeze(-1) if loss_fn is None else loss_fn.value_from_logits(o)  # type: ignore[operator]
+        return o.squeeze(-1) if loss_fn is None else loss_fn.value_from_logits(o)
 
     for _ in range(epochs):
         for idx in torch.randperm(len(x)).split(64):
@@ -74,9 +75,11 @@ def fit(
             if method == "mse":
                 loss = F.mse_loss(o.squeeze(-1), y_noisy[idx])
             elif method == "mse_categorical":
-                loss = F.mse_loss(loss_fn.value_from_logits(o), y_noisy[idx])  # type: ignore[union-attr]
+                assert loss_fn is not None
+                loss = F.mse_loss(loss_fn.value_from_logits(o), y_noisy[idx])
             else:
-                loss = loss_fn(o, y_noisy[idx])  # type: ignore[misc]
+                assert loss_fn is not None
+                loss = loss_fn(o, y_noisy[idx])
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()

@@ -111,8 +111,8 @@ def main(argv: list[str] | None = None) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(5.5, 3.5))
-    for nb, row in zip(bins, grid):
-        ax.plot(ratios, row, marker="o", label=f"{nb} bins")
+    for nb, means in zip(bins, grid):
+        ax.plot(ratios, means, marker="o", label=f"{nb} bins")
     ax.set_xscale("log")
     ax.set_xticks(list(ratios), [f"{r:g}" for r in ratios])
     ax.minorticks_off()

@@ -26,12 +26,15 @@ import random
 import statistics
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import torch
 
 from benchmarks._common import environment, quick_mode, write_outputs
 from hlgauss_torch.sb3.hyperparams import cartpole_dqn_kwargs, minatar_dqn_kwargs
+
+if TYPE_CHECKING:
+    from hlgauss_torch.sb3.dqn.policies import DQNLoss
 
 CANDIDATES = ("sb3_dqn", "hl_gauss", "two_hot", "c51", "mse", "sb3_dqn_fused", "hl_gauss_loop")
 #: (candidate, baseline) pairs that use the same Adam implementation
@@ -73,7 +76,7 @@ def build(candidate: str, env_id: str, seed: int) -> Any:
     return HLGaussDQN(
         policy,
         env_id,
-        loss=loss,
+        loss=cast("DQNLoss", loss),
         v_min=v_min,
         v_max=v_max,
         num_bins=51,

@@ -100,6 +100,8 @@ REFERENCES = {
 class PaperHLGauss(nn.Module):
     """The paper's Appendix A listing, verbatim in torch (float32, no clipping)."""
 
+    support: Tensor
+
     def __init__(self, min_value: float, max_value: float, num_bins: int, sigma: float) -> None:
         super().__init__()
         self.min_value, self.max_value, self.num_bins, self.sigma = (
@@ -326,24 +328,24 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def make_step(kind: str, fn: Any, inputs: dict[str, Tensor]) -> Callable[[], None]:
+def make_step(kind: str, fn: Any, inputs: dict[str, Any]) -> Callable[[], None]:
     """A zero-argument forward+backward (or projection) step."""
     if kind == "floor":
         x = inputs["logits"].detach().clone().requires_grad_(True)
         gout = torch.full_like(x, 1.0 / max(1, x.numel() // x.shape[-1]))
 
-        def step() -> None:
+        def floor_step() -> None:
             torch.log_softmax(x, -1).backward(gout)
             x.grad = None
 
-        return step
+        return floor_step
     if kind == "projection":
         args = (inputs["q"], inputs["r"], inputs["g"], inputs["d"], inputs["z"])
 
-        def step() -> None:
+        def projection_step() -> None:
             fn(*args)
 
-        return step
+        return projection_step
     x = inputs["logits"].detach().clone().requires_grad_(True)
     y = inputs["target"]
 
@@ -466,7 +468,7 @@ def gate_family(
     label: str,
     shape: tuple[int, ...],
     cands: dict[str, Any],
-    inputs: dict[str, Tensor],
+    inputs: dict[str, Any],
     device: torch.device,
     seed: int,
 ) -> tuple[list[dict[str, Any]], set[str]]:

@@ -26,13 +26,16 @@ from __future__ import annotations
 
 import argparse
 import time
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
 from benchmarks._common import RawStore, environment, quick_mode, run_pool, write_outputs
 from benchmarks.stats import iqm, probability_of_improvement, stratified_bootstrap_ci
 from hlgauss_torch.sb3.hyperparams import cartpole_dqn_kwargs, minatar_dqn_kwargs
+
+if TYPE_CHECKING:
+    from hlgauss_torch.sb3.dqn.policies import DQNLoss
 
 LOSSES = ("mse", "huber", "hl_gauss", "two_hot", "c51")
 GAMES = (
@@ -102,14 +105,15 @@ def run_one(job: tuple[str, str, int, bool]) -> tuple[str, dict[str, Any]]:
     cfg, steps = config(game, quick)
     policy = cfg.pop("policy")
     env = Monitor(make_env(game))
-    model = HLGaussDQN(policy, env, loss=loss, seed=seed, **cfg)
+    model = HLGaussDQN(policy, env, loss=cast("DQNLoss", loss), seed=seed, **cfg)
     start = time.perf_counter()
     model.learn(steps)
     wall = time.perf_counter() - start
     eval_env = Monitor(make_env(game))
     eval_env.reset(seed=100_000 + seed)
-    mean, std = evaluate_policy(
-        model, eval_env, n_eval_episodes=3 if quick else 10, deterministic=True
+    mean, std = cast(
+        "tuple[float, float]",
+        evaluate_policy(model, eval_env, n_eval_episodes=3 if quick else 10, deterministic=True),
     )
     returns = [float(r) for r in env.get_episode_rewards()]
     ends = np.cumsum(env.get_episode_lengths()).tolist()

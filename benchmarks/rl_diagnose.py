@@ -31,12 +31,17 @@ from __future__ import annotations
 import argparse
 import functools
 import time
-from typing import Any
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any, SupportsFloat, cast
 
 import gymnasium as gym
 import numpy as np
 
 from benchmarks._common import RawStore, environment, quick_mode, run_pool, write_outputs
+
+if TYPE_CHECKING:
+    from hlgauss_torch.sb3 import HLGaussDQN
+    from hlgauss_torch.sb3.dqn.policies import DQNLoss
 
 GAMES = ("MinAtar/SpaceInvaders-v1", "MinAtar/Breakout-v1")
 WINDOW = 5_000
@@ -154,7 +159,7 @@ class NoisyReward(gym.RewardWrapper):
         self.scale = scale
         self.rng = np.random.default_rng(seed)
 
-    def reward(self, reward: float) -> float:
+    def reward(self, reward: SupportsFloat) -> float:
         return float(reward) + float(self.rng.uniform(-self.scale / 2, self.scale / 2))
 
 
@@ -263,7 +268,7 @@ def run_one(job: tuple[Any, ...]) -> tuple[str, dict[str, Any]]:
             t = self.num_timesteps
             if t >= self.next_diag:
                 self.next_diag += every
-                if t > self.model.learning_starts:
+                if t > cast("HLGaussDQN", self.model).learning_starts:
                     diag.append({"step": t, **_diagnostics(self.model)})
             for info in self.locals["infos"]:
                 if "episode" in info:  # Monitor's record of an episode that just ended
@@ -276,9 +281,9 @@ def run_one(job: tuple[Any, ...]) -> tuple[str, dict[str, Any]]:
         return env if not noise else NoisyReward(env, noise, seed + 10_000 * i)
 
     policy = "MlpPolicy" if game.startswith("CartPole") else "CnnPolicy"
-    makers = [functools.partial(make, i) for i in range(n_envs)]
+    makers: list[Callable[[], gym.Env]] = [functools.partial(make, i) for i in range(n_envs)]
     agent_env = make() if n_envs == 1 else DummyVecEnv(makers)
-    model = HLGaussDQN(policy, agent_env, loss=loss, seed=seed, **cfg)
+    model = HLGaussDQN(policy, agent_env, loss=cast("DQNLoss", loss), seed=seed, **cfg)
     start = time.perf_counter()
     model.learn(steps, callback=Diagnose())
     wall = time.perf_counter() - start
@@ -547,7 +552,7 @@ def _reuse_runs(
     """
     if not sources or not todo:
         return todo
-    found = {}
+    found: dict[tuple[Any, ...], tuple[str, dict[str, Any]]] = {}
     for src in sources:
         for r in RawStore(src, quick).load_all():
             key = _identity(r["game"], r["seed"], r["steps"], r["loss"], r["hyperparameters"])

@@ -108,8 +108,9 @@ def run_one(job: tuple[str, int, bool]) -> tuple[str, dict[str, Any]]:
     ) -> None:
         if step % every:
             return
-        q = out if out.dim() == 2 else F.expected_value(out, net_centers)
-        q_taken = taken if taken.dim() == 1 else F.expected_value(taken, net_centers)
+        # a scalar head (no loss object) outputs Q values, a categorical one logits
+        q = out if net_centers is None else F.expected_value(out, net_centers)
+        q_taken = taken if net_centers is None else F.expected_value(taken, net_centers)
         top2 = q.topk(2, dim=1).values
         done = d > 0.5
         grads = [p.grad.norm() for p in net.parameters() if p.grad is not None]

@@ -15,12 +15,15 @@ from __future__ import annotations
 
 import argparse
 import time
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
 from benchmarks._common import environment, quick_mode, write_outputs
 from benchmarks.rl_compare import config, make_env
+
+if TYPE_CHECKING:
+    from hlgauss_torch.sb3.dqn.policies import DQNLoss
 
 CHECKPOINTS = 5
 BATCHES, BATCH_SIZE = 10, 1024
@@ -56,23 +59,24 @@ def run_one(game: str, loss: str, seed: int, quick: bool) -> dict[str, Any]:
     cfg, steps = config(game, quick)
     policy = cfg.pop("policy")
     env = Monitor(make_env(game))
-    model = HLGaussDQN(policy, env, loss=loss, seed=seed, **cfg)
+    model = HLGaussDQN(policy, env, loss=cast("DQNLoss", loss), seed=seed, **cfg)
     points: list[dict[str, Any]] = []
     every = steps // CHECKPOINTS
 
     class Measure(BaseCallback):
         def _on_step(self) -> bool:
-            if self.num_timesteps % every == 0 and self.model.replay_buffer.size() > 0:
+            buffer = model.replay_buffer
+            if self.num_timesteps % every == 0 and buffer is not None and buffer.size() > 0:
                 # the measurement's replay samples must not shift the training's own
                 state = np.random.get_state()
-                t = td_targets(self.model)
+                t = td_targets(model)
                 np.random.set_state(state)
-                outside = (t > self.model.v_max) | (t < self.model.v_min)
+                outside = (t > model.v_max) | (t < model.v_min)
                 recent = env.get_episode_rewards()[-20:]
                 points.append(
                     dict(
                         steps=int(self.num_timesteps),
-                        exploration_rate=float(self.model.exploration_rate),
+                        exploration_rate=float(model.exploration_rate),
                         target_out_of_support=float(outside.float().mean()),
                         target_max=float(t.max()),
                         target_mean=float(t.mean()),
