@@ -289,10 +289,10 @@ def run_one(job: tuple[Any, ...]) -> tuple[str, dict[str, Any]]:
     wall = time.perf_counter() - start
     # how often the TD targets left the support: the train() calls where more than 1 % of
     # them did (what OutOfSupportWarning counts) and the range they spanned
-    monitor = getattr(model, "_out_of_support", None)
+    monitor = model.out_of_support
     support = (
         {}
-        if monitor is None or loss in ("mse", "huber")
+        if monitor is None
         else {
             "calls_over_1pct": monitor.offending_calls,
             "updates": model._n_updates,

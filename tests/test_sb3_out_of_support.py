@@ -95,6 +95,13 @@ def test_dqn_on_cartpole_with_the_default_support_warns_and_suggests_the_returns
     assert collector.messages == messages  # the SB3 logger gets it too
     assert logged(model, collector, "train/target_out_of_support") > 0.01
     assert logged(model, collector, "train/target_max") > 10.0
+    # the same record, read from the model
+    record = model.out_of_support
+    assert record is not None and record.offending_calls >= 1
+    assert record.target_range[1] == pytest.approx(logged(model, collector, "train/target_max"))
+    assert record.target_range[1] > 10.0 and record.return_bounds == (0.0, 100.0)
+    low, high = record.suggested_support  # later calls may widen the warned suggestion
+    assert low <= v_min and high >= v_max and high <= 110.0
 
 
 def test_dqn_with_a_support_that_covers_the_returns_does_not_warn() -> None:
@@ -110,6 +117,7 @@ def test_scalar_losses_do_not_warn() -> None:  # they do not clip their targets
     messages, collector = train_collecting(model, 64)
     assert messages == []
     assert logged(model, collector, "train/target_out_of_support") > 0.5
+    assert model.out_of_support is None  # nothing was clipped to report
 
 
 def test_ppo_on_cartpole_with_the_default_support_warns_and_suggests_the_returns_range() -> None:
@@ -121,6 +129,9 @@ def test_ppo_on_cartpole_with_the_default_support_warns_and_suggests_the_returns
     v_min, v_max = suggested(messages[0])
     assert v_min <= 0.0 and 100.0 <= v_max <= 110.0
     assert logged(model, collector, "train/target_max") > 10.0
+    assert model.out_of_support is not None
+    assert model.out_of_support.offending_calls == 1
+    assert model.out_of_support.suggested_support == (v_min, v_max)
 
     well_sized = HLGaussPPO(
         "MlpPolicy", "CartPole-v1", n_steps=128, batch_size=64, n_epochs=1, seed=0, v_max=100.0
@@ -144,6 +155,11 @@ def test_sac_on_pendulum_with_the_default_support_warns_and_suggests_the_returns
     # the worst sampled reward (Pendulum's start in -16.3 to about -10) received forever
     assert v_min <= -1000.0 and v_max >= 0.0
     assert logged(model, collector, "train/target_min") < -10.0
+    assert model.out_of_support is not None
+    assert model.out_of_support.target_range[0] < -10.0
+    # it goes on recording after the warning: its suggestion covers the warned one
+    low, high = model.out_of_support.suggested_support
+    assert low <= v_min and high >= v_max
 
 
 def test_the_warning_repeats_on_the_10th_and_100th_offending_call_only() -> None:
@@ -202,8 +218,17 @@ def test_suggested_support_is_round_and_covers_the_range(
 
 def test_dqn_monitor_is_rebuilt_on_load(tmp_path: Any) -> None:
     model = cartpole_dqn_at_top_of_support()
-    model._out_of_support.offending_calls = 5
+    train_collecting(model, 96)
+    assert model.out_of_support is not None and model.out_of_support.offending_calls >= 1
     model.save(tmp_path / "m")
     loaded = HLGaussDQN.load(tmp_path / "m")
-    assert loaded._out_of_support.offending_calls == 0
-    assert (loaded._out_of_support.v_min, loaded._out_of_support.v_max) == (-10.0, 10.0)
+    assert loaded.out_of_support is not None and loaded.out_of_support.offending_calls == 0
+    assert (loaded.out_of_support.v_min, loaded.out_of_support.v_max) == (-10.0, 10.0)
+
+
+def test_suggested_support_before_training_names_the_fix() -> None:
+    record = HLGaussDQN("MlpPolicy", "CartPole-v1").out_of_support
+    assert record is not None
+    expected = r"HLGaussDQN has not recorded any TD targets.*learn\(\)"
+    with pytest.raises(RuntimeError, match=expected):
+        _ = record.suggested_support

@@ -13,6 +13,7 @@ from .out_of_support import (
     OUT_OF_SUPPORT_WARN_FRACTION,
     OutOfSupportMonitor,
     OutOfSupportWarning,
+    ReportsOutOfSupport,
     suggest_support,
     target_range_stats,
 )
@@ -42,6 +43,7 @@ __all__ = [
     "MinAtarCNN",
     "OutOfSupportMonitor",
     "OutOfSupportWarning",
+    "ReportsOutOfSupport",
     "cartpole_dqn_kwargs",
     "check_algorithm_args",
     "check_centers",

@@ -15,6 +15,7 @@ __all__ = [
     "OUT_OF_SUPPORT_WARN_FRACTION",
     "OutOfSupportMonitor",
     "OutOfSupportWarning",
+    "ReportsOutOfSupport",
     "suggest_support",
     "target_range_stats",
 ]
@@ -149,7 +150,16 @@ class OutOfSupportMonitor:
 
     @property
     def suggested_support(self) -> tuple[float, float]:
-        """A round ``(v_min, v_max)`` covering the targets and return bounds seen so far."""
+        """A round ``(v_min, v_max)`` covering the targets and return bounds seen so far.
+
+        Raises:
+            RuntimeError: Before the first :meth:`update` with finite targets.
+        """
+        if not math.isfinite(self.target_range[0]) and not math.isfinite(self.return_bounds[0]):
+            raise RuntimeError(
+                f"{self.algorithm} has not recorded any {self.targets} yet: train the model "
+                "(learn()) before reading its suggested support"
+            )
         low = min(v for v in (*self.target_range[:1], *self.return_bounds[:1]) if v < math.inf)
         high = max(v for v in (*self.target_range[1:], *self.return_bounds[1:]) if v > -math.inf)
         return suggest_support(low, high)
@@ -209,3 +219,39 @@ class OutOfSupportMonitor:
             "1st, 10th, 100th, ... such call; silence it with warnings.simplefilter('ignore', "
             "hlgauss_torch.sb3.OutOfSupportWarning)."
         )
+
+
+class ReportsOutOfSupport:
+    """Gives ``HLGaussDQN``, ``HLGaussPPO`` and ``HLGaussSAC`` their ``out_of_support``.
+
+    A model builds its :class:`OutOfSupportMonitor` in ``_setup_model`` (so again on
+    ``load``: the record is not saved) as ``_out_of_support``; this mixin reads it.
+    """
+
+    _out_of_support: OutOfSupportMonitor
+
+    @property
+    def out_of_support(self) -> OutOfSupportMonitor | None:
+        """What this model's ``train()`` calls saw of their targets against the support.
+
+        The record since the model was built or loaded: ``offending_calls`` (``train()``
+        calls with more than 1 % of their targets outside ``[v_min, v_max]``, the ones
+        :class:`OutOfSupportWarning` counts), ``target_range`` (the targets' ``(min, max)``
+        before clipping), ``return_bounds`` (the return bounds of the rewards seen) and
+        ``suggested_support`` (a round ``(v_min, v_max)`` covering both). ``None`` for a
+        loss that does not clip its targets (DQN's ``"mse"`` and ``"huber"``).
+
+        Examples:
+            >>> from hlgauss_torch.sb3 import HLGaussDQN
+            >>> model = HLGaussDQN("MlpPolicy", "CartPole-v1", learning_starts=64,
+            ...                    train_freq=16, seed=0).learn(256)
+            >>> model.out_of_support.offending_calls >= 0
+            True
+            >>> HLGaussDQN("MlpPolicy", "CartPole-v1", loss="mse").out_of_support is None
+            True
+        """
+        return self._out_of_support if self._clips_targets() else None
+
+    def _clips_targets(self) -> bool:
+        """Whether the loss clips its targets into the support (the categorical ones do)."""
+        return True

@@ -18,7 +18,11 @@ from ..._validation import check_choice
 from ...losses import C51Loss, HLGaussLoss, TwoHotLoss
 from ..common.minatar import maybe_register_minatar
 from ..common.optim import clip_grad_norm, with_fused_adam
-from ..common.out_of_support import OutOfSupportMonitor, target_range_stats
+from ..common.out_of_support import (
+    OutOfSupportMonitor,
+    ReportsOutOfSupport,
+    target_range_stats,
+)
 from ..common.support import (
     DEFAULT_SIGMA_RATIO,
     check_algorithm_args,
@@ -63,7 +67,7 @@ def _check_head_type(policy_kwargs: dict[str, Any], loss: str) -> None:
     )
 
 
-class HLGaussDQN(DQN):
+class HLGaussDQN(ReportsOutOfSupport, DQN):
     """DQN whose Q-network is trained with a cross-entropy loss (Farebrother et al. 2024).
 
     A subclass of SB3's ``DQN`` (``isinstance(model, DQN)`` holds) that accepts every ``DQN``
@@ -358,7 +362,7 @@ class HLGaussDQN(DQN):
         self.logger.record("train/target_out_of_support", target_stats[0])
         self.logger.record("train/target_min", target_stats[1])
         self.logger.record("train/target_max", target_stats[2])
-        if self.loss not in SCALAR_LOSSES:
+        if self._clips_targets():
             self.logger.record("train/q_entropy", q_entropy)
             # the scalar losses do not clip their targets: nothing to warn about
             self._out_of_support.update(target_stats, self.num_timesteps, self.logger)
@@ -482,6 +486,10 @@ class HLGaussDQN(DQN):
             reset_num_timesteps=reset_num_timesteps,
             progress_bar=progress_bar,
         )
+
+    def _clips_targets(self) -> bool:
+        # the scalar losses regress on the raw TD targets: nothing is clipped
+        return self.loss not in SCALAR_LOSSES
 
     def _excluded_save_params(self) -> list[str]:
         # The loss module is rebuilt from the saved hyper-parameters in _setup_model().

@@ -17,7 +17,7 @@ from ... import functional as F
 from ...losses import HLGaussLoss
 from ..common.minatar import maybe_register_minatar
 from ..common.optim import clip_grad_norm, with_fused_adam
-from ..common.out_of_support import OutOfSupportMonitor
+from ..common.out_of_support import OutOfSupportMonitor, ReportsOutOfSupport
 from ..common.support import (
     DEFAULT_SIGMA_RATIO,
     check_algorithm_args,
@@ -35,7 +35,7 @@ __all__ = ["HLGaussPPO"]
 SelfHLGaussPPO = TypeVar("SelfHLGaussPPO", bound="HLGaussPPO")
 
 
-class HLGaussPPO(PPO):
+class HLGaussPPO(ReportsOutOfSupport, PPO):
     """PPO whose critic is trained by classification: HL-Gauss cross-entropy vs the returns.
 
     A subclass of SB3's ``PPO`` that accepts every ``PPO`` argument in the same place. The

@@ -15,7 +15,11 @@ from stable_baselines3.sac import SAC
 from ... import functional as F
 from ...losses import HLGaussLoss
 from ..common.optim import with_fused_adam
-from ..common.out_of_support import OutOfSupportMonitor, target_range_stats
+from ..common.out_of_support import (
+    OutOfSupportMonitor,
+    ReportsOutOfSupport,
+    target_range_stats,
+)
 from ..common.support import (
     DEFAULT_SIGMA_RATIO,
     check_algorithm_args,
@@ -34,7 +38,7 @@ __all__ = ["HLGaussSAC"]
 SelfHLGaussSAC = TypeVar("SelfHLGaussSAC", bound="HLGaussSAC")
 
 
-class HLGaussSAC(SAC):
+class HLGaussSAC(ReportsOutOfSupport, SAC):
     """SAC whose critics are trained by classification (HL-Gauss cross-entropy).
 
     A subclass of SB3's ``SAC`` that accepts every ``SAC`` argument in the same place. Each
