@@ -34,7 +34,7 @@ from benchmarks._common import environment, quick_mode, write_outputs
 from hlgauss_torch.sb3.hyperparams import cartpole_dqn_kwargs, minatar_dqn_kwargs
 
 if TYPE_CHECKING:
-    from hlgauss_torch.sb3.dqn.policies import DQNLoss
+    from hlgauss_torch.sb3.dqn import DQNLoss
 
 CANDIDATES = ("sb3_dqn", "hl_gauss", "two_hot", "c51", "mse", "sb3_dqn_fused", "hl_gauss_loop")
 #: (candidate, baseline) pairs that use the same Adam implementation

@@ -35,7 +35,7 @@ from benchmarks.stats import iqm, probability_of_improvement, stratified_bootstr
 from hlgauss_torch.sb3.hyperparams import cartpole_dqn_kwargs, minatar_dqn_kwargs
 
 if TYPE_CHECKING:
-    from hlgauss_torch.sb3.dqn.policies import DQNLoss
+    from hlgauss_torch.sb3.dqn import DQNLoss
 
 LOSSES = ("mse", "huber", "hl_gauss", "two_hot", "c51")
 GAMES = (

@@ -41,7 +41,7 @@ from benchmarks._common import RawStore, environment, quick_mode, run_pool, writ
 
 if TYPE_CHECKING:
     from hlgauss_torch.sb3 import HLGaussDQN
-    from hlgauss_torch.sb3.dqn.policies import DQNLoss
+    from hlgauss_torch.sb3.dqn import DQNLoss
 
 GAMES = ("MinAtar/SpaceInvaders-v1", "MinAtar/Breakout-v1")
 WINDOW = 5_000

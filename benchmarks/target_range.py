@@ -23,7 +23,7 @@ from benchmarks._common import environment, quick_mode, write_outputs
 from benchmarks.rl_compare import config, make_env
 
 if TYPE_CHECKING:
-    from hlgauss_torch.sb3.dqn.policies import DQNLoss
+    from hlgauss_torch.sb3.dqn import DQNLoss
 
 CHECKPOINTS = 5
 BATCHES, BATCH_SIZE = 10, 1024
