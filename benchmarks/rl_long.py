@@ -8,7 +8,8 @@ for every loss in ``rl_diagnose.py``), on Breakout, Asterix, Freeway and SpaceIn
 over games with 95 % stratified bootstrap CIs. Cost: a 50k-step run takes 65-80 s with two
 running side by side on this machine's two cores, so about 6-7 minutes a 250k run and
 4 worker-hours for 3 seeds (36 runs), 6-7 for 5: the largest budget of about 6 worker-hours.
-Two leads the long run raised are variants against their loss's recipe (``VARIANTS``).
+Two leads the long run raised are variants against their loss's recipe (``VARIANTS``), and
+so is a learning-rate check at this budget, each loss at 1e-3 and at 3e-3.
 
 Run: ``python -m benchmarks.rl_long [--quick] [--workers 2]``; resumable
 (``results/rl_long/raw``), so it can be spread over sessions.
@@ -63,9 +64,24 @@ VARIANTS |= {
     "hl_gauss_vmax20": ("hl_gauss", WIDE, tuned_overrides("hl_gauss") | WIDE_SUPPORT),
     "c51_vmax20": ("c51", WIDE, tuned_overrides("c51") | WIDE_SUPPORT),
 }
+#: the same learning-rate check for every loss at this budget, before any recipe changes on
+#: it: each loss at both 1e-3 and 3e-3 (its recipe is one of the two; C51's other is the lead
+#: above), so that no loss gets more tuning at 250k steps than another
+LR_CHECK = {1e-3: "lr1e-3", 3e-3: "lr3e-3"}
+VARIANTS |= {
+    f"{loss}_{tag}": (loss, "learning rate", tuned_overrides(loss) | {"learning_rate": lr})
+    for loss in LOSSES
+    for lr, tag in LR_CHECK.items()
+    if minatar_dqn_kwargs(loss)["learning_rate"] != lr and f"{loss}_{tag}" not in VARIANTS
+}
 BASELINE = {loss: loss for loss in LOSSES}
-#: the leads against MSE's recipe too, since no MSE variant changes the same setting
-EXTRA_PAIRS = tuple((v, "mse") for v in ("c51_lr1e-3", "hl_gauss_vmax20", "c51_vmax20"))
+#: the leads against MSE's recipe too, since no MSE variant changes the same setting, and
+#: each cross-entropy against MSE at the same learning rate
+EXTRA_PAIRS = tuple((v, "mse") for v in ("c51_lr1e-3", "hl_gauss_vmax20", "c51_vmax20")) + (
+    ("hl_gauss_lr1e-3", "mse"),
+    ("hl_gauss", "mse_lr3e-3"),
+    ("c51", "mse_lr3e-3"),
+)
 
 
 def main(argv: list[str] | None = None) -> None:
