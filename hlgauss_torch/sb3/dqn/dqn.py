@@ -102,18 +102,19 @@ class HLGaussDQN(ReportsOutOfSupport, DQN):
 
     All six run through the same :meth:`train`, so comparisons are like for like.
 
-    Returns outside ``[v_min, v_max]``: targets are clipped into the support (HL-Gauss puts
-    the Gaussian's outside mass on the end bin, Two-Hot and C51 put it on the end atom), so
-    the network cannot represent Q-values outside it; the fraction of such targets is logged
-    as ``train/target_out_of_support``, and a :meth:`train` call where it exceeds 1 % warns
-    (:class:`~hlgauss_torch.sb3.OutOfSupportWarning`, on the model's 1st, 10th, 100th, ...
-    such call) with the targets' range and a suggested support. Choose the range from the
+    Returns outside ``[v_min, v_max]``: targets are clipped into the support (HL-Gauss puts the
+    Gaussian's outside mass on the end bin, Two-Hot and C51 put it on the end atom), so the
+    network cannot represent Q-values outside it; the fraction of such targets is logged as
+    ``train/target_out_of_support``, and a :meth:`train` call where it exceeds 1 % warns
+    (:class:`~hlgauss_torch.sb3.OutOfSupportWarning`, on the model's 1st, 10th, 100th, ... such
+    call) with the targets' range and a suggested support; ``model.out_of_support`` holds the
+    record (:class:`~hlgauss_torch.sb3.common.ReportsOutOfSupport`). Choose the range from the
     reward bounds with :func:`hlgauss_torch.support.return_range` (e.g. ``(0, 100)`` for
     CartPole at ``gamma=0.99``). HL-Gauss reads values within about ``sigma`` of the ends out
     with a bias towards the inside; widening the range with
     :func:`hlgauss_torch.support.padded_range` removes it and is optional (its effect on a
-    single-file CartPole DQN and on MinAtar was within the noise; the rl-zoo3 CartPole
-    recipe won without it).
+    single-file CartPole DQN and on MinAtar was within the noise; the rl-zoo3 CartPole recipe
+    won without it).
 
     Logged under ``train/`` (one device sync per :meth:`train` call, none per gradient step):
     ``loss``, ``n_updates``, ``target_out_of_support`` (fraction of TD targets outside

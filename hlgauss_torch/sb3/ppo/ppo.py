@@ -39,16 +39,17 @@ class HLGaussPPO(ReportsOutOfSupport, PPO):
     """PPO whose critic is trained by classification: HL-Gauss cross-entropy vs the returns.
 
     A subclass of SB3's ``PPO`` that accepts every ``PPO`` argument in the same place. The
-    policy (:class:`~hlgauss_torch.sb3.CategoricalActorCriticPolicy`) has a value
-    head with ``K`` logits over bins with edges ``linspace(v_min, v_max, K + 1)``; its expected
-    value is what rollouts, GAE and time-limit bootstrapping use, unchanged. The value loss
-    is the HL-Gauss cross-entropy of the value logits against the TD(lambda) returns, as the
-    paper does for an IMPALA critic (§4.2.2), in place of PPO's MSE; ``vf_coef`` weights it
-    as before (its scale is now nats, about ``log K`` at the start, not squared return
-    units). Returns outside ``[v_min, v_max]`` are clipped to the support; their fraction is
-    logged as ``train/target_out_of_support``, and a :meth:`train` call where it exceeds 1 %
-    warns (:class:`~hlgauss_torch.sb3.OutOfSupportWarning`, on the model's 1st, 10th, 100th,
-    ... such call) with the returns' range and a suggested support. Pick the range with
+    policy (:class:`~hlgauss_torch.sb3.CategoricalActorCriticPolicy`) has a value head with
+    ``K`` logits over bins with edges ``linspace(v_min, v_max, K + 1)``; its expected value is
+    what rollouts, GAE and time-limit bootstrapping use, unchanged. The value loss is the
+    HL-Gauss cross-entropy of the value logits against the TD(lambda) returns, as the paper does
+    for an IMPALA critic (§4.2.2), in place of PPO's MSE; ``vf_coef`` weights it as before (its
+    scale is now nats, about ``log K`` at the start, not squared return units). Returns outside
+    ``[v_min, v_max]`` are clipped to the support; their fraction is logged as
+    ``train/target_out_of_support``, and a :meth:`train` call where it exceeds 1 % warns
+    (:class:`~hlgauss_torch.sb3.OutOfSupportWarning`, on the model's 1st, 10th, 100th, ... such
+    call) with the returns' range and a suggested support; ``model.out_of_support`` holds the
+    record (:class:`~hlgauss_torch.sb3.common.ReportsOutOfSupport`). Pick the range with
     :func:`hlgauss_torch.support.return_range` (or normalise rewards with ``VecNormalize``).
 
     ``clip_range_vf`` has the meaning it has in SB3: SB3 computes the MSE on

@@ -42,15 +42,15 @@ class HLGaussSAC(ReportsOutOfSupport, SAC):
     """SAC whose critics are trained by classification (HL-Gauss cross-entropy).
 
     A subclass of SB3's ``SAC`` that accepts every ``SAC`` argument in the same place. Each
-    critic outputs ``K`` logits over bins with edges ``linspace(v_min, v_max, K + 1)``; the
-    soft TD target ``y = r + gamma_n (1 - done) (min_i Q_target_i(s', a') - alpha log pi(a'|s'))``
-    is built from the critics' expected values as in SB3, and each critic minimises the
-    HL-Gauss cross-entropy against ``y`` (the sum over critics replaces SB3's
-    ``0.5 * sum`` of MSEs). The actor loss uses the expected values, unchanged. Targets
-    outside the support are clipped into it (``train/target_out_of_support``); a
-    :meth:`train` call where more than 1 % are warns
-    (:class:`~hlgauss_torch.sb3.OutOfSupportWarning`, on the model's 1st, 10th, 100th, ...
-    such call) with their range and a suggested support. The rewards' return bounds in the
+    critic outputs ``K`` logits over bins with edges ``linspace(v_min, v_max, K + 1)``; the soft
+    TD target ``y = r + gamma_n (1 - done) (min_i Q_target_i(s', a') - alpha log pi(a'|s'))`` is
+    built from the critics' expected values as in SB3, and each critic minimises the HL-Gauss
+    cross-entropy against ``y`` (the sum over critics replaces SB3's ``0.5 * sum`` of MSEs). The
+    actor loss uses the expected values, unchanged. Targets outside the support are clipped into
+    it (``train/target_out_of_support``); a :meth:`train` call where more than 1 % are warns
+    (:class:`~hlgauss_torch.sb3.OutOfSupportWarning`, on the model's 1st, 10th, 100th, ... such
+    call) with their range and a suggested support; ``model.out_of_support`` holds the record
+    (:class:`~hlgauss_torch.sb3.common.ReportsOutOfSupport`). The rewards' return bounds in the
     suggestion include the entropy bonus ``-gamma alpha log pi(a'|s')``.
 
     Logged as SB3's SAC (``critic_loss`` is now in nats) plus ``target_out_of_support``,
