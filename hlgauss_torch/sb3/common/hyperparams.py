@@ -104,14 +104,15 @@ def minatar_dqn_kwargs(loss: str | None = None, *, tuned: bool = True) -> dict[s
     HL-Gauss loses at small scale"). ``minatar_dqn_kwargs("hl_gauss")`` is HL-Gauss's best
     recipe here: keep its learning rate, 12x the shared schedule's and 3x MSE's.
 
-    Tested at 250k steps on four MinAtar games too (``benchmarks/rl_long.py``, 3 seeds):
-    HL-Gauss stayed level with MSE; C51 at 3e-3 fell far behind on Asterix and Freeway. For
-    runs that long pass ``learning_rate=1e-3`` with ``"c51"`` (area +41 % [+32 %, +53 %]
-    over 3e-3, still behind MSE); the recipe keeps 3e-3 because every loss's learning rate
-    was chosen by the same 50k-step sweep. From about 70k steps on the targets outgrow
-    ``[-10, 10]`` (:class:`~hlgauss_torch.sb3.OutOfSupportWarning`); ``v_max=20.0,
-    num_bins=76`` (the same bin width) covered them and raised HL-Gauss's area by 8 %
-    [+3 %, +15 %].
+    Tested at 250k steps on four MinAtar games too (``benchmarks/rl_long.py``, 5 seeds a
+    game): HL-Gauss learned modestly faster than MSE (a larger area on three games,
+    P(HL-Gauss > MSE) 0.72 [0.59, 0.84]) and ended level with it; C51 at 3e-3 fell far
+    behind on Asterix and Freeway. For runs that long pass ``learning_rate=1e-3`` with
+    ``"c51"`` (area +37 % [+28 %, +49 %] over 3e-3, still behind MSE); the recipe keeps 3e-3
+    because every loss's learning rate was chosen by the same 50k-step sweep. From about 70k
+    steps on the targets outgrow ``[-10, 10]`` (:class:`~hlgauss_torch.sb3.OutOfSupportWarning`);
+    ``v_max=20.0, num_bins=76`` (the same bin width) covered them and raised HL-Gauss's area
+    by 7 % [+3 %, +12 %].
 
     Args:
         loss: One of :data:`hlgauss_torch.sb3.LOSSES`; returned as ``loss``. Default: the
