@@ -509,19 +509,22 @@ def plot(
     keys = ("window_curve", "entropy", "terminal_q_error")
     fig, axes = plt.subplots(len(keys), len(games), figsize=(4.2 * len(games), 8), squeeze=False)
     for j, g in enumerate(games):
-        for v in shown:
+        # one colour a variant in every panel, also where a variant has no line (MSE has
+        # no entropy): the colour cycle alone would shift the colours against the legend
+        for n, v in enumerate(shown):
+            colour = f"C{n % 10}"
             runs = [r for r in records if r["game"] == g and r["variant"] == v]
             if not runs:
                 continue
             c = np.mean([r["window_curve"] for r in runs], 0)
             x = (np.arange(c.size) + 1) * runs[0]["steps"] / c.size
-            axes[0][j].plot(x, c, label=v)
+            axes[0][j].plot(x, c, label=v, color=colour)
             for i, k in enumerate(keys[1:], start=1):
                 pts = [(d["step"], d[k]) for r in runs for d in r["diagnostics"] if k in d]
                 if pts:
                     s, y = np.array(pts).T
                     us = np.unique(s)
-                    axes[i][j].plot(us, [np.nanmean(y[s == u]) for u in us], label=v)
+                    axes[i][j].plot(us, [np.nanmean(y[s == u]) for u in us], label=v, color=colour)
         axes[0][j].set_title(g.replace("MinAtar/", ""), fontsize=10)
         for i, k in enumerate(keys):
             axes[i][j].set_ylabel(k.replace("_", " "))

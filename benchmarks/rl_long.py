@@ -77,7 +77,8 @@ VARIANTS |= {
 BASELINE = {loss: loss for loss in LOSSES}
 #: the leads against MSE's recipe too, since no MSE variant changes the same setting, and
 #: each cross-entropy against MSE at the same learning rate
-EXTRA_PAIRS = tuple((v, "mse") for v in ("c51_lr1e-3", "hl_gauss_vmax20", "c51_vmax20")) + (
+EXTRA_PAIRS = (
+    *((v, "mse") for v in ("c51_lr1e-3", "hl_gauss_vmax20", "c51_vmax20")),
     ("hl_gauss_lr1e-3", "mse"),
     ("hl_gauss", "mse_lr3e-3"),
     ("c51", "mse_lr3e-3"),
