@@ -224,6 +224,36 @@ def test_sweep_reports_the_extra_pairs_it_is_given() -> None:
     assert "| hl_gauss_combo | lr + sigma | mse_lr1e-3 | 3 | +50%" in table
 
 
+def test_sweep_figure_keeps_one_colour_a_variant_in_every_panel(tmp_path, monkeypatch) -> None:
+    pytest.importorskip("matplotlib")
+    import matplotlib.figure
+
+    from benchmarks.rl_diagnose import plot
+
+    def run(variant: str, with_entropy: bool) -> dict:
+        diag = {"step": 10, "terminal_q_error": 1.0} | ({"entropy": 2.0} if with_entropy else {})
+        return {
+            "game": "CartPole-v1",
+            "variant": variant,
+            "steps": 20,
+            "window_curve": [1.0, 2.0],
+            "diagnostics": [diag],
+        }
+
+    saved = []
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", lambda fig, *a, **k: saved.append(fig))
+    # MSE has no entropy line: the variants after it must keep their colours in that panel
+    records = [run("mse", False), run("hl_gauss", True), run("c51", True)]
+    plot(records, tmp_path / "f.png", ("CartPole-v1",), ("mse", "hl_gauss", "c51"))
+    curves, entropy, q_error = (ax for ax in saved[0].axes)
+    colour = {line.get_label(): line.get_color() for line in curves.lines}
+    assert len(set(colour.values())) == 3
+    assert [line.get_label() for line in entropy.lines] == ["hl_gauss", "c51"]
+    for panel in (entropy, q_error):
+        for line in panel.lines:
+            assert line.get_color() == colour[line.get_label()]
+
+
 def test_loss_aggregate_uses_the_seeds_every_loss_finished(monkeypatch) -> None:
     pytest.importorskip("gymnasium")
     from benchmarks import rl_compare
