@@ -112,7 +112,8 @@ def minatar_dqn_kwargs(loss: str | None = None, *, tuned: bool = True) -> dict[s
     because every loss's learning rate was chosen by the same 50k-step sweep. From about 70k
     steps on the targets outgrow ``[-10, 10]`` (:class:`~hlgauss_torch.sb3.OutOfSupportWarning`);
     ``v_max=20.0, num_bins=76`` (the same bin width) covered them and raised HL-Gauss's area
-    by 7 % [+3 %, +12 %].
+    by 7 % [+3 %, +12 %]. A learning-rate check at 250k steps (2 of 3 seeds a game so far)
+    found 1e-3 best for every loss there, with HL-Gauss 32 % ahead of MSE in area.
 
     Args:
         loss: One of :data:`hlgauss_torch.sb3.LOSSES`; returned as ``loss``. Default: the
