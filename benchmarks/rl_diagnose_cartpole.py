@@ -63,6 +63,11 @@ VARIANTS: dict[str, tuple[str, str, dict[str, Any]]] = {
         "learning rate 1e-3 + sigma 4",
         {"learning_rate": 1e-3, "sigma_ratio": 4.0},
     ),
+    "hl_gauss_lr1e-3_padded": (
+        "hl_gauss",
+        "learning rate 1e-3 + support padded",
+        {"learning_rate": 1e-3, "padded": True},
+    ),
 }
 BASELINE = {"mse": "mse", "hl_gauss": "hl_gauss", "mse_categorical": "hl_gauss"}
 #: each combination against MSE at its best learning rate and against HL-Gauss at the same
@@ -70,7 +75,7 @@ BASELINE = {"mse": "mse", "hl_gauss": "hl_gauss", "mse_categorical": "hl_gauss"}
 EXTRA_PAIRS = (
     *(
         (v, b)
-        for v in ("hl_gauss_lr1e-3_sigma2", "hl_gauss_lr1e-3_sigma4")
+        for v in ("hl_gauss_lr1e-3_sigma2", "hl_gauss_lr1e-3_sigma4", "hl_gauss_lr1e-3_padded")
         for b in ("mse_lr1e-3", "hl_gauss_lr1e-3")
     ),
     ("mse_categorical", "mse_lr1e-3"),
@@ -153,11 +158,12 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--seeds", type=int, default=None)
+    ap.add_argument("--variants", nargs="*", default=None, help="a subset of the variants")
     ap.add_argument("--no-train", action="store_true", help="only summarise saved runs")
     args = ap.parse_args(argv)
     quick = quick_mode(args.quick)
     seeds = args.seeds or (1 if quick else 5)
-    variants = ["mse", "hl_gauss"] if quick else list(VARIANTS)
+    variants = args.variants or (["mse", "hl_gauss"] if quick else list(VARIANTS))
     store = RawStore("rl_diagnose_cartpole", quick)
     jobs = [(v, s, quick) for s in range(seeds) for v in variants]
     todo = [] if args.no_train else [j for j in jobs if not store.has(f"{j[0]}__{j[1]}")]

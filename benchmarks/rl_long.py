@@ -74,6 +74,18 @@ VARIANTS |= {
     for lr, tag in LR_CHECK.items()
     if minatar_dqn_kwargs(loss)["learning_rate"] != lr and f"{loss}_{tag}" not in VARIANTS
 }
+#: the lower side of the bracket for the two losses the long-run rule compares (the rule in
+#: ``benchmarks/README.md``): 1e-3 won at both, so each needs a tried rate below it
+VARIANTS |= {
+    f"{loss}_lr3e-4": (loss, "learning rate", tuned_overrides(loss) | {"learning_rate": 3e-4})
+    for loss in ("mse", "hl_gauss")
+}
+#: HL-Gauss at its best 250k-step rate on the support the long runs' targets needed
+VARIANTS["hl_gauss_lr1e-3_vmax20"] = (
+    "hl_gauss",
+    f"learning rate 1e-3 + {WIDE}",
+    tuned_overrides("hl_gauss") | {"learning_rate": 1e-3} | WIDE_SUPPORT,
+)
 BASELINE = {loss: loss for loss in LOSSES}
 #: the leads against MSE's recipe too, since no MSE variant changes the same setting, and
 #: each cross-entropy against MSE at the same learning rate
