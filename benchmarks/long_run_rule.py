@@ -149,7 +149,7 @@ def decide(
         }
         for g, a, b, c, d in zip(games, ha, ma, hf, mf)
     }
-    largest = int(np.argmax([per_game[g]["area_ratio"] for g in games]))
+    largest = int(np.argmax([float(a.mean() / b.mean()) for a, b in zip(ha, ma)]))
     p = bootstrap(prob_improvement, ha, ma, reps)
     geo = bootstrap(log_ratio, ha, ma, reps)
     geo_wo = bootstrap(lambda x, y: log_ratio(x, y, drop=largest), ha, ma, reps)
