@@ -1,0 +1,553 @@
+"""Exact growth of a categorical model's support during training.
+
+A categorical critic trained on ``[min_value, max_value]`` cannot predict a value outside it.
+:func:`grow_support` widens the support in place, without changing what the model predicts:
+
+* the loss's support gains ``below`` bins under its lower end and ``above`` bins over its
+  upper end, of the same width as its own (uniform) bins; the old bins keep their exact
+  values, and HL-Gauss keeps its ``sigma`` in value units (the same number of bin widths);
+* the last layer, whose ``n_outputs * K`` output rows are laid out as ``n_outputs`` groups of
+  ``K`` logits (``logits.view(B, n_outputs, K)``), gets the new rows inside each group, with
+  zero weights and a bias so low that the new bins take a negligible probability (below);
+* the optimizers' state for that layer (Adam's and AdamW's moments, SGD's momentum, ...) gets
+  zeros for the new rows, the history of a row that never had a gradient, and the optimizers
+  keep pointing at the same parameter objects (their ``.data`` is replaced);
+* copies of the layer (target networks, averaged models) get the same new rows, and other
+  holders of the same support (a head's centres, a separate
+  :class:`~hlgauss_torch.CategoricalProjection`) the same support.
+
+How exact. Let ``L_a`` be the smallest ``logsumexp`` of output ``a``'s old logits over the
+reference logits (``logits=``, or the layer's bias, which is the logits at zero features).
+The new rows get the bias ``L_a - log(n_new / max_prob)``, so at every reference input the new
+bins together hold a probability ``Q <= max_prob``. The old bins' probabilities shrink by the
+factor ``1 / (1 + Q)``, hence:
+
+* each prediction moves by at most ``Q * max_j |c_j - v| <= max_prob * (max_value -
+  min_value)`` (the new support's ends);
+* the cross-entropy against a target with no mass on the new bins (a C51 target, or an
+  HL-Gauss/Two-Hot target that lies inside the old support away from its ends) moves by
+  ``log(1 + Q) <= max_prob``; its gradient with respect to an old logit by at most ``Q``
+  times that logit's probability, and the new logits' gradients are at most ``Q``.
+
+The default ``max_prob = 1e-9`` keeps every change below 1e-6 relative for predictions larger
+than a thousandth of the support's span, and below the float32 rounding of the readout
+itself. It also keeps the dormant rows' gradients below Adam's ``eps`` (1e-8), so the new rows
+stay where they were put until targets reach them. Targets that the old support clipped (or
+whose HL-Gauss mass it cut off at an end) do get a different, better target: that is the
+purpose of growing.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from .heads import CategoricalHead
+from .losses import C51Loss, CategoricalProjection, HLGaussLoss, TwoHotLoss
+from .support import bin_centers
+
+__all__ = ["SupportGrowth", "bins_to_cover", "grow_support"]
+
+CategoricalLoss = HLGaussLoss | TwoHotLoss | C51Loss
+_LOSSES = (HLGaussLoss, TwoHotLoss, C51Loss)
+
+
+@dataclass(frozen=True)
+class SupportGrowth:
+    """What :func:`grow_support` did: enough to repeat it on a fresh model of the old shape.
+
+    Attributes:
+        below: Bins added under the old lower end.
+        above: Bins added over the old upper end.
+        num_bins: The number of bins ``K`` after growth.
+        min_value: The support's lower end after growth.
+        max_value: The support's upper end after growth.
+        new_bias: The new rows' bias, one number per output (``(n_outputs,)``); pass it as
+            ``new_bias=`` to grow another model identically.
+    """
+
+    below: int
+    above: int
+    num_bins: int
+    min_value: float
+    max_value: float
+    new_bias: tuple[float, ...]
+
+
+# --------------------------------------------------------------------------------------------
+# The support
+# --------------------------------------------------------------------------------------------
+
+
+def _support_tensor(module: nn.Module) -> tuple[str, Tensor]:
+    """The buffer that defines ``module``'s bins: ``("edges", e)`` or ``("centers", c)``."""
+    if isinstance(module, HLGaussLoss):
+        return "edges", module.edges
+    centers = getattr(module, "centers", None)
+    if not isinstance(centers, Tensor):
+        raise TypeError(f"{type(module).__name__} holds no support (no 'centers' buffer)")
+    return "centers", centers
+
+
+def _uniform_width(name: str, values: Tensor, side: str) -> float:
+    """The bins' common width; raises when they are not uniform (to float rounding)."""
+    v = values.detach().to("cpu", torch.float64)
+    widths = v[1:] - v[:-1]
+    width = float(v[-1] - v[0]) / (v.numel() - 1)
+    eps = torch.finfo(values.dtype).eps if values.dtype.is_floating_point else 0.0
+    tol = 8.0 * max(eps, torch.finfo(torch.float64).eps) * float(v.abs().max())
+    if float((widths - width).abs().max()) > tol:
+        raise ValueError(
+            f"cannot grow the support {side}: its {name} are not uniform (bin widths from "
+            f"{float(widths.min()):.6g} to {float(widths.max()):.6g}), and growth appends bins "
+            "of the support's one bin width. Build the loss on a uniform support "
+            "(min_value, max_value, num_bins) to grow it, or build a wider non-uniform one"
+        )
+    return width
+
+
+def _grown_values(values: Tensor, width: float, below: int, above: int) -> Tensor:
+    """``values`` with ``below`` / ``above`` new entries ``width`` apart at its ends.
+
+    The old entries keep their exact values; the new ones are computed in float64 from the
+    ends and rounded once to the buffer's dtype.
+    """
+    lo, hi = float(values[0]), float(values[-1])
+    steps_lo = torch.arange(below, 0, -1, dtype=torch.float64)
+    steps_hi = torch.arange(1, above + 1, dtype=torch.float64)
+    new_lo = (lo - width * steps_lo).to(values.dtype).to(values.device)
+    new_hi = (hi + width * steps_hi).to(values.dtype).to(values.device)
+    return torch.cat([new_lo, values.detach(), new_hi])
+
+
+def _set_support(module: nn.Module, name: str, values: Tensor) -> None:
+    """Replaces ``module``'s support buffers (``edges`` and/or ``centers``) by new tensors.
+
+    ``values`` are the new edges (``name == "edges"``) or centres, in the loss's dtype; a
+    holder's centres keep their own dtype.
+    """
+    old_centers: Tensor = module.get_buffer("centers")
+    centers = bin_centers(values) if name == "edges" else values
+    if name == "edges":
+        module.edges = values.clone()
+    if isinstance(module, CategoricalHead):
+        module.num_bins = int(centers.numel())
+    module.centers = centers.to(old_centers.dtype).clone()
+
+
+def _check_same_support(holder: nn.Module, loss: nn.Module) -> None:
+    """Raises unless ``holder`` (a copy) holds the loss's bins: its edges, or its centres."""
+    name, values = _support_tensor(holder)
+    own_name, own = _support_tensor(loss)
+    if name != own_name:  # a holder of centres beside an HL-Gauss loss: its bin centres
+        own = _support_tensor(loss)[1] if own_name == "centers" else bin_centers(own)
+    if values.shape != own.shape or not torch.equal(values.detach().cpu(), own.detach().cpu()):
+        raise ValueError(
+            f"copies hold a {type(holder).__name__} on other bins than the loss's: a support "
+            "holder in copies must have the loss's edges or centres"
+        )
+
+
+def bins_to_cover(loss: nn.Module, low: float, high: float, *, margin: int = 0) -> tuple[int, int]:
+    """Bins to add below and above the support so that ``[low, high]`` lies inside it.
+
+    The counts are those :func:`grow_support` takes: whole bins of the support's width, plus
+    ``margin`` more on each side that needs growing (HL-Gauss reads values within about one
+    sigma of an end inwards, so a margin of a few bins keeps the covered values clear of it).
+
+    Args:
+        loss: A loss of this package on a uniform support.
+        low: The smallest value to cover.
+        high: The largest value to cover (``>= low``).
+        margin: Extra bins on each side that grows (``>= 0``).
+
+    Returns:
+        ``(below, above)``, both 0 when the support already covers ``[low, high]``.
+
+    Examples:
+        >>> from hlgauss_torch import HLGaussLoss
+        >>> bins_to_cover(HLGaussLoss(0.0, 10.0, 10), -0.5, 12.0, margin=1)
+        (2, 3)
+    """
+    name, values = _support_tensor(loss)
+    for arg, v in (("low", low), ("high", high)):
+        if isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(v):
+            raise ValueError(f"{arg} must be a finite number, got {v!r}")
+    if low > high:
+        raise ValueError(f"low must be <= high, got low={low}, high={high}")
+    _check_count("margin", margin)
+    lo, hi = float(values[0]), float(values[-1])
+    below = above = 0
+    if low < lo:
+        below = math.ceil((lo - low) / _uniform_width(name, values, "below")) + margin
+    if high > hi:
+        above = math.ceil((high - hi) / _uniform_width(name, values, "above")) + margin
+    return below, above
+
+
+# --------------------------------------------------------------------------------------------
+# The layer
+# --------------------------------------------------------------------------------------------
+
+
+def _check_count(name: str, value: Any) -> int:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise TypeError(f"{name} must be an integer, got {type(value).__name__}")
+    if value < 0:
+        raise ValueError(f"{name} must be >= 0 (a number of bins to add), got {value}")
+    return int(value)
+
+
+def _linear_of(layer: nn.Module, name: str) -> nn.Linear:
+    if isinstance(layer, CategoricalHead):
+        return layer.linear
+    if isinstance(layer, nn.Linear):
+        return layer
+    raise TypeError(
+        f"{name} must be the nn.Linear that outputs the logits or a CategoricalHead, got "
+        f"{type(layer).__name__}"
+    )
+
+
+def _outputs_of(layer: nn.Module, loss: nn.Module, n_outputs: int | None, name: str) -> int:
+    """How many groups of ``K`` logits ``layer`` outputs; raises when it does not fit ``loss``."""
+    k = int(_support_tensor(loss)[1].numel()) - (1 if isinstance(loss, HLGaussLoss) else 0)
+    linear = _linear_of(layer, name)
+    width = linear.out_features
+    if isinstance(layer, CategoricalHead):
+        groups = layer.n_outputs or 1
+        if layer.num_bins != k:
+            raise ValueError(
+                f"{name} is a CategoricalHead over {layer.num_bins} bins but the loss has {k}: "
+                "grow the head that was built on this loss's support"
+            )
+        if n_outputs is not None and n_outputs != groups:
+            raise ValueError(f"n_outputs={n_outputs} but the head has n_outputs={groups}")
+        return groups
+    if n_outputs is not None:
+        if isinstance(n_outputs, bool) or not isinstance(n_outputs, numbers.Integral):
+            raise TypeError(f"n_outputs must be an integer, got {type(n_outputs).__name__}")
+        if n_outputs < 1:
+            raise ValueError(f"n_outputs must be >= 1, got {n_outputs}")
+        if width != n_outputs * k:
+            raise ValueError(
+                f"{name} has {width} outputs but n_outputs * K = {n_outputs} * {k} = "
+                f"{n_outputs * k}: pass the layer whose outputs are the loss's logits, laid out "
+                f"as (n_outputs, K)"
+            )
+        return int(n_outputs)
+    if width % k != 0:
+        raise ValueError(
+            f"{name} has {width} outputs, not a multiple of the loss's {k} bins: pass the "
+            "layer whose outputs are the loss's logits (n_outputs * K of them)"
+        )
+    return width // k
+
+
+def _grow_rows(t: Tensor, groups: int, k: int, below: int, above: int, fill: Tensor) -> Tensor:
+    """``(groups * k, *rest) -> (groups * (below + k + above), *rest)``, new rows ``fill``.
+
+    ``fill`` is ``(groups,)``: one value per group for every new entry of that group.
+    """
+    rest = t.shape[1:]
+    old = t.detach().reshape(groups, k, *rest)
+    f = fill.to(device=t.device, dtype=t.dtype).reshape(groups, 1, *([1] * len(rest)))
+    lo = f.expand(groups, below, *rest)
+    hi = f.expand(groups, above, *rest)
+    return torch.cat([lo, old, hi], 1).reshape(groups * (below + k + above), *rest)
+
+
+def _reference_lse(linear: nn.Linear, logits: Tensor | None, groups: int, k: int) -> Tensor:
+    """The smallest ``logsumexp`` per output over the reference logits, ``(groups,)`` float64."""
+    if logits is None:
+        assert linear.bias is not None
+        ref = linear.bias.detach().to(torch.float64).reshape(1, groups, k)
+    else:
+        if not isinstance(logits, Tensor):
+            raise TypeError(f"logits must be a tensor, got {type(logits).__name__}")
+        fits = logits.ndim >= 1 and logits.shape[-1] == groups * k
+        fits = fits or (logits.ndim >= 2 and logits.shape[-2:] == (groups, k))
+        fits = fits or (groups == 1 and logits.ndim >= 1 and logits.shape[-1] == k)
+        if not fits or logits.numel() == 0:
+            raise ValueError(
+                f"logits have shape {tuple(logits.shape)}; expected a non-empty batch of the "
+                f"layer's logits before growth, (*batch, {groups * k}) or (*batch, {groups}, {k})"
+            )
+        ref = logits.detach().to(torch.float64).reshape(-1, groups, k)
+        if not bool(torch.isfinite(ref).all()):
+            raise ValueError("logits must be finite to place the new rows below them")
+    return torch.logsumexp(ref, -1).amin(0).cpu()
+
+
+def _new_bias(
+    new_bias: float | Sequence[float] | Tensor | None,
+    linear: nn.Linear,
+    logits: Tensor | None,
+    max_prob: float,
+    groups: int,
+    k: int,
+    n_new: int,
+) -> Tensor:
+    """The new rows' bias, ``(groups,)`` float64 on the CPU."""
+    if new_bias is not None:
+        if logits is not None:
+            raise ValueError("pass either new_bias or logits (to derive it from), not both")
+        b = torch.as_tensor(new_bias, dtype=torch.float64).detach().cpu().reshape(-1)
+        if b.numel() == 1:
+            b = b.expand(groups).clone()
+        if b.numel() != groups or not bool(torch.isfinite(b).all()):
+            raise ValueError(
+                f"new_bias must be a finite number or {groups} finite numbers (one per "
+                f"output), got {new_bias!r}"
+            )
+        return b
+    if not (isinstance(max_prob, numbers.Real) and 0.0 < float(max_prob) < 1.0):
+        raise ValueError(f"max_prob must be in (0, 1), got {max_prob!r}")
+    return _reference_lse(linear, logits, groups, k) - math.log(n_new / float(max_prob))
+
+
+# --------------------------------------------------------------------------------------------
+# The optimizers
+# --------------------------------------------------------------------------------------------
+
+
+def _state_fill(optimizer: torch.optim.Optimizer, param: Tensor, key: str) -> float:
+    """The value a state entry starts at for a parameter that has seen no gradient."""
+    if isinstance(optimizer, torch.optim.Adagrad) and key == "sum":
+        for group in optimizer.param_groups:
+            if any(p is param for p in group["params"]):
+                return float(group["initial_accumulator_value"])
+    return 0.0
+
+
+def _check_state(optimizer: torch.optim.Optimizer, param: Tensor | None) -> None:
+    """Raises unless every tensor in ``param``'s state is a scalar or shaped like ``param``."""
+    if param is None:
+        return
+    for key, value in optimizer.state.get(param, {}).items():
+        if isinstance(value, Tensor) and value.numel() > 1 and value.shape != param.shape:
+            raise ValueError(
+                f"cannot extend {type(optimizer).__name__}'s state {key!r} of shape "
+                f"{tuple(value.shape)} for a parameter of shape {tuple(param.shape)}: only "
+                "state shaped like its parameter (Adam's and AdamW's moments, SGD's momentum, "
+                "RMSprop's averages, ...) can grow with it. Rebuild the optimizer after growth"
+            )
+
+
+def _swap_in_optimizer(
+    optimizer: torch.optim.Optimizer,
+    old: nn.Parameter,
+    new: nn.Parameter,
+    groups: int,
+    k: int,
+    below: int,
+    above: int,
+) -> None:
+    """Puts ``new`` where ``old`` was in ``optimizer``: its param group and its grown state."""
+    state = optimizer.state.pop(old, None)
+    if state:
+        for key, value in list(state.items()):
+            if isinstance(value, Tensor) and value.numel() > 1 and value.shape == old.shape:
+                fill = torch.full((groups,), _state_fill(optimizer, old, key), dtype=torch.float64)
+                state[key] = _grow_rows(value, groups, k, below, above, fill)
+        optimizer.state[new] = state
+    for group in optimizer.param_groups:
+        params = group["params"]
+        for i, p in enumerate(params):
+            if p is old:
+                params[i] = new  # in place: optimizers that keep the list (LBFGS) see it too
+
+
+# --------------------------------------------------------------------------------------------
+# The operation
+# --------------------------------------------------------------------------------------------
+
+
+def _split_copies(
+    copies: Iterable[nn.Module], layer: nn.Module, loss: nn.Module, linear: nn.Linear
+) -> tuple[list[nn.Linear], list[nn.Module], list[CategoricalHead]]:
+    """Sorts ``copies`` into layers (grown like ``layer``) and support holders."""
+    layers: list[nn.Linear] = []
+    holders: list[nn.Module] = []
+    heads: list[CategoricalHead] = []
+    seen = {id(layer), id(loss), id(linear)}
+    for i, copy in enumerate(copies):
+        if id(copy) in seen:
+            raise ValueError(f"copies[{i}] is the layer, the loss or another copy already given")
+        seen.add(id(copy))
+        if isinstance(copy, (*_LOSSES, CategoricalProjection)):
+            holders.append(copy)
+            continue
+        other = _linear_of(copy, f"copies[{i}]")
+        if id(other) in seen and other is not copy:
+            raise ValueError(f"copies[{i}] wraps a layer already given")
+        seen.add(id(other))
+        if (other.in_features, other.out_features) != (linear.in_features, linear.out_features):
+            raise ValueError(
+                f"copies[{i}] maps {other.in_features} -> {other.out_features} features but the "
+                f"layer maps {linear.in_features} -> {linear.out_features}: a copy must have "
+                "the layer's shape"
+            )
+        if (other.bias is None) != (linear.bias is None):
+            raise ValueError(f"copies[{i}] and the layer differ in having a bias")
+        if isinstance(copy, CategoricalHead):
+            if not isinstance(layer, CategoricalHead) or copy.n_outputs != layer.n_outputs:
+                raise ValueError(f"copies[{i}] is a head of another layout than the layer")
+            heads.append(copy)
+        layers.append(other)
+    return layers, holders, heads
+
+
+@torch.no_grad()
+def grow_support(
+    loss: CategoricalLoss,
+    layer: nn.Linear | CategoricalHead,
+    *,
+    below: int = 0,
+    above: int = 0,
+    n_outputs: int | None = None,
+    optimizers: Iterable[torch.optim.Optimizer] = (),
+    copies: Iterable[nn.Module] = (),
+    logits: Tensor | None = None,
+    max_prob: float = 1e-9,
+    new_bias: float | Sequence[float] | Tensor | None = None,
+) -> SupportGrowth:
+    """Widens ``loss``'s support and ``layer``'s logits in place, keeping every prediction.
+
+    Appends ``below`` bins under the support's lower end and ``above`` bins over its upper
+    end, of the support's own width, to the loss, to the layer (new rows of zero weights and
+    a low bias), to the optimizers' state and to the copies; see the module docstring for how
+    little the predictions, losses and gradients move. Call it between optimizer steps.
+
+    Args:
+        loss: An :class:`~hlgauss_torch.HLGaussLoss`, :class:`~hlgauss_torch.TwoHotLoss` or
+            :class:`~hlgauss_torch.C51Loss` on a uniform support.
+        layer: The ``nn.Linear`` that outputs the logits, ``(B, in) -> (B, n_outputs * K)``
+            read as ``(B, n_outputs, K)``, or the :class:`~hlgauss_torch.CategoricalHead` on
+            the loss's support. It needs a bias.
+        below: Bins to add under the lower end (``>= 0``).
+        above: Bins to add over the upper end (``>= 0``).
+        n_outputs: Values the layer predicts per input (e.g. one per action); by default its
+            width divided by ``K``. Given, it is checked against the layer.
+        optimizers: Optimizers whose state for the layer's (and copies') parameters grows
+            with them. Parameters they hold keep their identity.
+        copies: Modules that follow: layers of the same shape (``nn.Linear`` or
+            ``CategoricalHead``, e.g. a target network's last layer), which get the same new
+            rows, and other holders of the support (a loss or
+            :class:`~hlgauss_torch.CategoricalProjection` on the same bins), which get the
+            same new support.
+        logits: Optional ``(*batch, n_outputs * K)`` or ``(*batch, n_outputs, K)`` logits of
+            inputs the model sees, before growth: the new rows are placed below them. By
+            default the reference is the layer's bias (its logits at zero features); pass a
+            batch when the features move the logits far from it.
+        max_prob: The most probability the new bins may take together at the reference
+            logits, in ``(0, 1)``.
+        new_bias: Instead of ``logits`` and ``max_prob``, the new rows' bias: a number or one
+            per output (``SupportGrowth.new_bias`` of an earlier growth repeats it).
+
+    Returns:
+        A :class:`SupportGrowth` record (the counts, the new support's ends and bins, the new
+        rows' bias).
+
+    Raises:
+        TypeError: ``loss`` is not a categorical loss of this package, ``layer`` not an
+            ``nn.Linear`` or ``CategoricalHead``, or a count not an integer.
+        ValueError: A negative count, a non-uniform support, a layer whose width is not
+            ``n_outputs * K``, a layer without a bias, a copy of another shape, or optimizer
+            state that cannot grow. Nothing is changed when it raises.
+
+    Examples:
+        >>> import torch
+        >>> from torch import nn
+        >>> from hlgauss_torch import HLGaussLoss
+        >>> loss_fn = HLGaussLoss(0.0, 10.0, 20)
+        >>> net = nn.Sequential(nn.Linear(4, 32), nn.ReLU(), nn.Linear(32, 2 * 20))
+        >>> opt = torch.optim.Adam(net.parameters())
+        >>> x = torch.randn(8, 4)
+        >>> before = loss_fn.value_from_logits(net(x).view(8, 2, 20))
+        >>> g = grow_support(loss_fn, net[-1], above=10, optimizers=[opt], logits=net(x))
+        >>> g.num_bins, g.max_value
+        (30, 15.0)
+        >>> after = loss_fn.value_from_logits(net(x).view(8, 2, 30))
+        >>> bool(torch.allclose(after, before, rtol=1e-6, atol=1e-6))
+        True
+    """
+    if not isinstance(loss, _LOSSES):
+        raise TypeError(
+            "loss must be an HLGaussLoss, TwoHotLoss or C51Loss, got " + type(loss).__name__
+        )
+    below, above = _check_count("below", below), _check_count("above", above)
+    linear = _linear_of(layer, "layer")
+    groups = _outputs_of(layer, loss, n_outputs, "layer")
+    if linear.bias is None:
+        raise ValueError(
+            "the layer has no bias: the new rows need one to start below the old logits; "
+            "build the last layer with bias=True"
+        )
+    copy_layers, holders, heads = _split_copies(copies, layer, loss, linear)
+    name, values = _support_tensor(loss)
+    for holder in holders:
+        _check_same_support(holder, loss)
+    k = int(values.numel()) - (1 if name == "edges" else 0)
+    n_new = below + above
+    if n_new == 0:
+        return SupportGrowth(0, 0, k, float(values[0]), float(values[-1]), ())
+    width = _uniform_width(name, values, "below" if below else "above")
+    optimizers = list(optimizers)
+    for opt in optimizers:
+        for lin in (linear, *copy_layers):
+            _check_state(opt, lin.weight)
+            _check_state(opt, lin.bias)
+    bias = _new_bias(new_bias, linear, logits, max_prob, groups, k, n_new)
+
+    # every check passed: from here on nothing raises
+    grown = _grown_values(values, width, below, above)
+    grown_centers = bin_centers(grown) if name == "edges" else grown
+    for holder in (loss, *holders):
+        if isinstance(holder, HLGaussLoss):
+            _set_support(holder, "edges", grown)
+        else:
+            _set_support(holder, "centers", grown_centers)
+    if isinstance(layer, CategoricalHead):
+        for head in (layer, *heads):
+            _set_support(head, "centers", grown_centers)
+    for lin in (linear, *copy_layers):
+        _grow_linear(lin, optimizers, groups, k, below, above, bias)
+    return SupportGrowth(
+        below, above, k + n_new, float(grown[0]), float(grown[-1]), tuple(bias.tolist())
+    )
+
+
+def _grow_linear(
+    linear: nn.Linear,
+    optimizers: list[torch.optim.Optimizer],
+    groups: int,
+    k: int,
+    below: int,
+    above: int,
+    bias: Tensor,
+) -> None:
+    """Replaces ``linear``'s parameters by grown ones (zero weights, ``bias``) everywhere.
+
+    New ``nn.Parameter`` objects, not new ``.data``: autograd keeps the shape of a leaf in the
+    graphs that use it, so a graph still alive from the last step (the previous loss) would
+    make the next backward fail on a parameter whose ``.data`` changed shape.
+    """
+    zeros = torch.zeros(groups, dtype=torch.float64)
+    for name, fill in (("weight", zeros), ("bias", bias)):
+        old = getattr(linear, name)
+        new = nn.Parameter(
+            _grow_rows(old, groups, k, below, above, fill), requires_grad=old.requires_grad
+        )
+        if old.grad is not None:
+            new.grad = _grow_rows(old.grad, groups, k, below, above, zeros)
+        for opt in optimizers:
+            _swap_in_optimizer(opt, old, new, groups, k, below, above)
+        setattr(linear, name, new)
+    linear.out_features = groups * (k + below + above)
