@@ -196,6 +196,16 @@ class _CategoricalLoss(SupportModule):
         check_choice("reduction", value, REDUCTIONS)
         self._reduction: Reduction = value
 
+    @property
+    def nan_policy(self) -> NanPolicy:
+        """``"raise"`` or ``"ignore"``; checked when set."""
+        return self._nan_policy
+
+    @nan_policy.setter
+    def nan_policy(self, value: NanPolicy) -> None:
+        check_choice("nan_policy", value, NAN_POLICIES)
+        self._nan_policy: NanPolicy = value
+
     def _bins(self) -> Tensor:
         """The buffer that defines the bins (``edges`` or ``centers``)."""
         bins: Tensor = getattr(self, self._support_name)
@@ -435,18 +445,39 @@ class HLGaussLoss(_CategoricalLoss):
             sigma = sigma_ratio * mean_width
         else:
             check_sigma(sigma, min_width)
-        self.sigma = float(sigma)
-        self.out_of_range: OutOfRange = out_of_range
-        self.nan_policy: NanPolicy = nan_policy
+        self._sigma = float(sigma)
+        self.out_of_range = out_of_range
+        self.nan_policy = nan_policy
         self.validate_args = validate_args
         self._register(bins, device)
+
+    @property
+    def sigma(self) -> float:
+        """The Gaussian's standard deviation in value units; checked and re-derived when set."""
+        return self._sigma
+
+    @sigma.setter
+    def sigma(self, value: float) -> None:
+        check_sigma(value, self._min_width)
+        self._sigma = float(value)
+        self._window = window_size(self._sigma, self._min_width, self.num_bins)
+
+    @property
+    def out_of_range(self) -> OutOfRange:
+        """``"clip"`` or ``"truncate"``; checked when set."""
+        return self._out_of_range
+
+    @out_of_range.setter
+    def out_of_range(self, value: OutOfRange) -> None:
+        check_choice("out_of_range", value, OUT_OF_RANGE)
+        self._out_of_range: OutOfRange = value
 
     def _derive(self, values: Tensor, dtype: torch.dtype) -> None:
         """Ends, smallest width, window size and uniform spacing from the edges and sigma."""
         super()._derive(values, dtype)
         self._min_width = float((values[1:] - values[:-1]).min())
-        check_sigma(self.sigma, self._min_width)
-        self._window = window_size(self.sigma, self._min_width, values.numel() - 1)
+        check_sigma(self._sigma, self._min_width)
+        self._window = window_size(self._sigma, self._min_width, values.numel() - 1)
         # uniform edges (to rounding) take the arithmetic bin lookup
         self._uniform = _uniform_spacing(values, dtype)
 
@@ -461,7 +492,7 @@ class HLGaussLoss(_CategoricalLoss):
         """Restores ``sigma`` (the cache is refreshed afterwards); refuses another loss's state."""
         _check_extra_state(self, state, ("sigma",))
         check_real("sigma", state["sigma"])
-        self.sigma = float(state["sigma"])
+        self._sigma = float(state["sigma"])
 
     @property
     def sigma_ratio(self) -> float:
@@ -563,7 +594,7 @@ class TwoHotLoss(_CategoricalLoss):
         bins, device = _resolve_support(
             min_value, max_value, num_bins, centers, uniform_centers, "centers"
         )
-        self.nan_policy: NanPolicy = nan_policy
+        self.nan_policy = nan_policy
         self.validate_args = validate_args
         self._register(bins, device)
 

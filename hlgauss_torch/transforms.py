@@ -19,6 +19,7 @@ References:
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import Protocol
 
@@ -51,6 +52,24 @@ def _odd(x: Tensor, f: Callable[[Tensor], Tensor]) -> Tensor:
     return torch.where(x >= 0, pos, neg)
 
 
+def _exact_below_eps(f: Callable[[Tensor], Tensor]) -> Callable[[Tensor], Tensor]:
+    """``f`` for ``log1p``/``expm1`` on ``v >= 0``, returning ``v`` itself below the dtype's eps.
+
+    There ``f(v) = v`` to rounding, and the vectorised ``log1p`` flushes the smallest
+    subnormals to 0; ``v`` is the correctly rounded answer.
+    """
+
+    def exact(v: Tensor) -> Tensor:
+        tiny = torch.finfo(v.dtype).eps if v.is_floating_point() else 0.0
+        return torch.where(v < tiny, v, f(v))
+
+    return exact
+
+
+_LOG1P = _exact_below_eps(torch.log1p)
+_EXPM1 = _exact_below_eps(torch.expm1)
+
+
 def symlog(x: Tensor) -> Tensor:
     """Symmetric logarithm ``sign(x) * log(1 + |x|)``.
 
@@ -58,14 +77,15 @@ def symlog(x: Tensor) -> Tensor:
         x: Any shape, floating point.
 
     Returns:
-        Tensor of the same shape and dtype. The gradient at 0 is 1.
+        Tensor of the same shape and dtype: exact for subnormal ``x`` (``symlog(x) = x`` to
+        rounding), ``+-inf`` for ``+-inf``. The gradient at 0 is 1.
 
     Examples:
         >>> import torch
         >>> symlog(torch.tensor([-1.0, 0.0, 1e-6]))
         tensor([-6.9315e-01,  0.0000e+00,  1.0000e-06])
     """
-    return _odd(x, torch.log1p)
+    return _odd(x, _LOG1P)
 
 
 def symexp(x: Tensor) -> Tensor:
@@ -77,7 +97,28 @@ def symexp(x: Tensor) -> Tensor:
         >>> torch.allclose(symexp(symlog(x)), x, rtol=1e-6)
         True
     """
-    return _odd(x, torch.expm1)
+    return _odd(x, _EXPM1)
+
+
+def _check_eps(eps: float) -> float:
+    """``eps`` as a float, or ``ValueError`` unless it is a finite number > 0."""
+    value = float(eps)
+    if not (math.isfinite(value) and value > 0):
+        raise ValueError(f"eps must be a finite number > 0, got {eps}")
+    return value
+
+
+def _keep_inf(f: Callable[[Tensor], Tensor]) -> Callable[[Tensor], Tensor]:
+    """``f`` on ``v >= 0`` with ``f(inf) = inf``: the rational forms below are ``inf / inf``.
+
+    ``f`` is evaluated at 0 in place of ``inf``, so no NaN enters the unused branch's gradient.
+    """
+
+    def with_inf(v: Tensor) -> Tensor:
+        inf = torch.isinf(v)
+        return torch.where(inf, v, f(torch.where(inf, 0.0, v)))
+
+    return with_inf
 
 
 def _h_pos(x: Tensor, eps: float) -> Tensor:
@@ -98,21 +139,20 @@ def h_transform(x: Tensor, eps: float = DEFAULT_H_EPS) -> Tensor:
     """The value rescaling ``h(x) = sign(x) (sqrt(|x| + 1) - 1) + eps x`` of Pohlen et al. 2018.
 
     Used by R2D2 and MuZero. Computed without cancellation, so ``h(x) / x`` is accurate for
-    tiny ``x``.
+    tiny ``x``; ``h(+-inf) = +-inf``.
 
     Args:
         x: Any shape, floating point.
-        eps: The linear term's weight (default ``1e-3``, as in the paper); must be > 0 for
-            the inverse to exist in closed form.
+        eps: The linear term's weight (default ``1e-3``, as in the paper); a finite number
+            > 0, for the inverse to exist in closed form.
 
     Examples:
         >>> import torch
         >>> h_transform(torch.tensor([0.0, 3.0]))
         tensor([0.0000, 1.0030])
     """
-    if eps <= 0:
-        raise ValueError(f"eps must be > 0, got {eps}")
-    return _odd(x, lambda v: _h_pos(v, eps))
+    eps = _check_eps(eps)
+    return _odd(x, _keep_inf(lambda v: _h_pos(v, eps)))
 
 
 def h_inverse(x: Tensor, eps: float = DEFAULT_H_EPS) -> Tensor:
@@ -121,7 +161,7 @@ def h_inverse(x: Tensor, eps: float = DEFAULT_H_EPS) -> Tensor:
     The closed form usually quoted, ``sign(x) (((sqrt(1 + 4 eps (|x| + 1 + eps)) - 1) /
     (2 eps))^2 - 1)``, subtracts two numbers close to 1 and loses all precision for small
     ``|x|`` in float32 (a 60x relative error at ``|x| = 1e-6``). This form is rationalised and
-    keeps the relative error at float32 rounding everywhere.
+    keeps the relative error at float32 rounding everywhere; ``h^-1(+-inf) = +-inf``.
 
     Examples:
         >>> import torch
@@ -129,9 +169,8 @@ def h_inverse(x: Tensor, eps: float = DEFAULT_H_EPS) -> Tensor:
         >>> torch.allclose(h_inverse(h_transform(x)), x, rtol=1e-6, atol=0)
         True
     """
-    if eps <= 0:
-        raise ValueError(f"eps must be > 0, got {eps}")
-    return _odd(x, lambda v: _h_inv_pos(v, eps))
+    eps = _check_eps(eps)
+    return _odd(x, _keep_inf(lambda v: _h_inv_pos(v, eps)))
 
 
 class ValueTransform(Protocol):
@@ -192,9 +231,7 @@ class HTransform:
     """
 
     def __init__(self, eps: float = DEFAULT_H_EPS) -> None:
-        if eps <= 0:
-            raise ValueError(f"eps must be > 0, got {eps}")
-        self.eps = float(eps)
+        self.eps = _check_eps(eps)
 
     def forward(self, x: Tensor) -> Tensor:
         """Applies :func:`h_transform`."""

@@ -4,6 +4,7 @@ environment switches read words as well as digits, and ``info()`` says which pat
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import subprocess
@@ -111,6 +112,58 @@ def test_unusable_optimised_builds_fall_back_to_the_baseline(tmp_path: Path, bre
         assert reason.startswith("loaded (") and "skipped" in reason, info
         expected = {"garbage": "", "stale": "stale build (ABI 1"}
         assert expected[breakage] in reason, info
+
+
+def _cut(path: Path, how: str) -> None:
+    """Truncates a build: to half its size, or to a few bytes past its ELF header's start."""
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2] if how == "truncated" else data[:20])
+
+
+@needs_kernels
+@pytest.mark.parametrize("how", ["truncated", "short"])
+def test_truncated_optimised_builds_are_skipped_before_they_are_mapped(
+    tmp_path: Path, how: str
+) -> None:
+    # mapping a truncated library and calling into it kills the interpreter with SIGBUS
+    native_dir = _package_copy(tmp_path)
+    for name in ("_kernels_v3.so", "_kernels_v4.so"):
+        _cut(native_dir / name, how)
+    call = "import torch; from hlgauss_torch import HLGaussLoss;"
+    call += " print(float(HLGaussLoss(-1.0, 1.0, 51)(torch.zeros(4, 51), torch.zeros(4))))"
+    environ = {k: v for k, v in os.environ.items() if not k.startswith("HLGAUSS")}
+    environ["PYTHONPATH"] = str(tmp_path)
+    proc = subprocess.run(
+        [sys.executable, "-c", f"{call}; {INFO}"],
+        capture_output=True,
+        text=True,
+        env=environ,
+        cwd=tmp_path,
+        check=False,
+    )
+    assert proc.returncode == 0, (proc.returncode, proc.stderr[-2000:])
+    loss, line = proc.stdout.strip().splitlines()[-2:]
+    assert float(loss) == pytest.approx(math.log(51), rel=1e-6)
+    info = json.loads(line)
+    assert info["path"] == "native" and str(info["library"]).endswith("_kernels_base.so"), info
+    if _cpu_level() >= 3:  # the CPU would have taken an optimised build: each skip says why
+        reason = str(info["reason"])
+        expected = "truncated file" if how == "truncated" else "not a shared library"
+        assert "_kernels_v3.so skipped: " + expected in reason, info
+
+
+@needs_kernels
+@pytest.mark.parametrize("how", ["truncated", "short"])
+def test_truncated_baseline_build_leaves_the_pytorch_path_and_says_why(
+    tmp_path: Path, how: str
+) -> None:
+    native_dir = _package_copy(tmp_path)
+    _cut(native_dir / "_kernels_base.so", how)
+    info = _info(tmp_path)
+    assert info.get("path") == "pytorch", info
+    assert str(info["reason"]).startswith("failed to load _kernels_base.so: "), info
+    expected = "truncated file" if how == "truncated" else "not a shared library"
+    assert expected in str(info["reason"]), info
 
 
 @needs_kernels

@@ -180,3 +180,35 @@ def test_transformed_edges(t) -> None:  # type: ignore[no-untyped-def]
         rtol=1e-5,
         atol=1e-6,
     )
+
+
+@pytest.mark.parametrize("fn", [h_transform, h_inverse, symlog, symexp])
+def test_infinities_map_to_infinities_of_the_same_sign(fn) -> None:  # type: ignore[no-untyped-def]
+    for dtype in (torch.float32, torch.float64):
+        x = torch.tensor([math.inf, -math.inf, 1.0, -1.0], dtype=dtype, requires_grad=True)
+        y = fn(x)
+        assert y[0] == math.inf and y[1] == -math.inf, (fn.__name__, y)
+        y.sum().backward()
+        assert not torch.isnan(x.grad).any(), (fn.__name__, x.grad)  # type: ignore[union-attr]
+
+
+@pytest.mark.parametrize("fn", [h_transform, h_inverse, HTransform])
+@pytest.mark.parametrize("eps", [math.nan, math.inf, -math.inf, 0.0, -1e-3])
+def test_h_refuses_an_eps_that_is_not_a_finite_positive_number(fn, eps: float) -> None:  # type: ignore[no-untyped-def]
+    with pytest.raises(ValueError, match="eps must be a finite number > 0"):
+        fn(torch.ones(2), eps=eps) if fn is not HTransform else HTransform(eps=eps)
+
+
+@pytest.mark.parametrize("fn", [symlog, symexp])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_symlog_and_symexp_are_exact_for_subnormals(fn, dtype: torch.dtype) -> None:  # type: ignore[no-untyped-def]
+    tiny = torch.finfo(dtype).tiny
+    smallest = float(torch.nextafter(torch.zeros((), dtype=dtype), torch.ones((), dtype=dtype)))
+    mags = torch.tensor([smallest, 2 * smallest, 7 * smallest, tiny / 3, tiny / 2], dtype=dtype)
+    x = torch.cat([mags, -mags])
+    assert bool((x != 0).all())
+    y = fn(x)
+    assert torch.equal(y, x), (fn.__name__, dtype, y, x)  # f(x) = x to rounding there
+    # and on a tensor long enough for the vectorised kernels
+    long = x.repeat(64)
+    assert torch.equal(fn(long), long)

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import ctypes
 import os
+import struct
+import sys
 import threading
 import warnings
 from pathlib import Path
@@ -53,8 +55,50 @@ def _max_level() -> tuple[int, str]:
     return 4, ""
 
 
+_PT_LOAD = 1
+
+
+def _check_elf(path: Path) -> None:
+    """Raises ``OSError`` unless ``path`` is a whole ELF file: every byte it maps is there.
+
+    ``dlopen`` maps a file's segments without comparing them with the file's size, and reading
+    a page past the end of a truncated file kills the process with ``SIGBUS`` instead of
+    raising, so the headers are checked first: the ELF magic, and the program headers, the
+    section headers and every loadable segment inside the file.
+    """
+    data = path.read_bytes()
+    size = len(data)
+    if size < 64 or data[:4] != b"\x7fELF":
+        raise OSError(f"not a shared library ({size} bytes, no ELF header)")
+    if data[4] != 2:  # the builds are 64-bit
+        raise OSError("not a 64-bit ELF file")
+    order = "<" if data[5] == 1 else ">"
+    phoff, shoff = struct.unpack_from(order + "QQ", data, 32)
+    phentsize, phnum, shentsize, shnum = struct.unpack_from(order + "HHHH", data, 54)
+    ends = {
+        "program headers": phoff + phentsize * phnum,
+        "section headers": shoff + shentsize * shnum,
+    }
+    if ends["program headers"] <= size:
+        for i in range(phnum):
+            kind, _, offset, _, _, filesz = struct.unpack_from(
+                order + "IIQQQQ", data, phoff + i * phentsize
+            )
+            if kind == _PT_LOAD:
+                ends[f"segment {i}"] = max(ends.get(f"segment {i}", 0), offset + filesz)
+    short = {what: end for what, end in ends.items() if end > size}
+    if short:
+        what, end = max(short.items(), key=lambda item: item[1])
+        raise OSError(f"truncated file ({size} bytes; its {what} end at byte {end})")
+
+
 def _open(path: Path) -> Any:
-    """Loads one build and binds its entry points; raises ``OSError`` if it cannot be used."""
+    """Loads one build and binds its entry points; raises ``OSError`` if it cannot be used.
+
+    On Linux the file is checked (:func:`_check_elf`) before anything maps it.
+    """
+    if sys.platform.startswith("linux"):
+        _check_elf(path)
     try:
         lib = ctypes.CDLL(str(path))
         lib.hlg_abi_version.restype = ctypes.c_int
