@@ -14,7 +14,8 @@
 #
 # The support is `[0, 100]`: CartPole pays 1 a step and `gamma = 0.99`, so no return exceeds
 # `1 / (1 - gamma) = 100`. Run it as a script (`python examples/05_plain_pytorch_dqn.py --loss
-# hl_gauss --seed 0`) or as this notebook; `HLGAUSS_QUICK=1` shrinks it to a smoke test.
+# hl_gauss --learning-rate 1e-3 --seeds 0 1 2`; `--help` lists every flag) or as this
+# notebook; `HLGAUSS_QUICK=1` shrinks it to a smoke test.
 # `benchmarks/rl_diagnose_cartpole.py` runs this same `train()` over seeds and settings.
 #
 # **Measured on this agent** (`benchmarks/README.md`, 5 seeds, 50k steps): with the settings
@@ -192,28 +193,75 @@ def train(cfg: Config, on_update: Callable[..., None] | None = None) -> dict[str
 
 
 # %% [markdown]
-# Run both losses side by side on a few seeds and compare the mean training-episode return
-# of the last quarter of the run. In a notebook the command-line arguments are ignored.
+# Run both losses side by side on a few seeds and compare two measures of each run: its
+# **area**, the mean training-episode return over 5k-step windows of environment steps
+# averaged over the run (how fast it learned; the measure `benchmarks/README.md` reports), and
+# the mean return of the episodes of the last quarter of the run (where it ended). Every
+# setting of `Config` that the README's advice mentions has a flag, e.g.
+# `--loss hl_gauss --learning-rate 1e-3 --seeds 0 1 2`. In a notebook the command-line
+# arguments are ignored.
 
 # %%
 QUICK = os.environ.get("HLGAUSS_QUICK", "") not in ("", "0")
+WINDOW = 5_000
+
+
+def area(log: dict[str, list[float]], steps: int, window: int = WINDOW) -> float:
+    """Mean over ``window``-step windows of the mean return of the episodes ending in each.
+
+    A window in which no episode ends carries the previous window's value (0 before the first
+    episode ends), so every window weighs the same whatever the episodes' lengths.
+    """
+    ends = np.asarray(log["episode_end_steps"])
+    rets = np.asarray(log["episode_returns"], dtype=float)
+    value, curve = 0.0, []
+    for i in range(max(1, steps // window)):
+        ending = (ends > i * window) & (ends <= (i + 1) * window)
+        value = float(rets[ending].mean()) if ending.any() else value
+        curve.append(value)
+    return float(np.mean(curve))
+
+
+def parse_args(argv: list[str]) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(description="single-file DQN on CartPole-v1")
+    ap.add_argument("--loss", nargs="+", choices=["mse", "hl_gauss", "mse_categorical"],
+                    help="one or more losses (default: mse and hl_gauss)")  # fmt: skip
+    ap.add_argument("--seeds", "--seed", nargs="+", type=int,
+                    help="one or more seeds (default: 0 1 2; 0 with HLGAUSS_QUICK=1)")  # fmt: skip
+    ap.add_argument("--steps", type=int,
+                    help="environment steps (default: 50k; 2k with HLGAUSS_QUICK=1)")  # fmt: skip
+    ap.add_argument("--learning-rate", type=float, default=Config.learning_rate)
+    ap.add_argument("--adam-eps", type=float, default=Config.adam_eps)
+    ap.add_argument("--v-min", type=float, default=Config.v_min)
+    ap.add_argument("--v-max", type=float, default=Config.v_max)
+    ap.add_argument("--num-bins", type=int, default=Config.num_bins)
+    ap.add_argument("--sigma-ratio", type=float, default=Config.sigma_ratio)
+    ap.add_argument("--padded", action="store_true", help="widen the support with padded_range")
+    ap.add_argument("--init-value", type=float, default=Config.init_value,
+                    help="start the categorical head's prediction here")  # fmt: skip
+    args = ap.parse_args(argv)
+    if args.steps is not None and args.steps < 1:
+        ap.error(f"--steps must be at least 1, got {args.steps}")
+    return args
 
 
 def main(argv: list[str]) -> None:
-    ap = argparse.ArgumentParser(description="single-file DQN on CartPole-v1")
-    ap.add_argument("--loss", choices=["mse", "hl_gauss", "mse_categorical"], default=None)
-    ap.add_argument("--seed", type=int, default=None)
-    ap.add_argument("--steps", type=int, default=None)
-    args = ap.parse_args(argv)
+    args = parse_args(argv)
     torch.set_num_threads(1)
-    losses = [args.loss] if args.loss else ["mse", "hl_gauss"]
-    seeds = [args.seed] if args.seed is not None else ([0] if QUICK else [0, 1, 2])
+    losses = args.loss or ["mse", "hl_gauss"]
+    seeds = args.seeds if args.seeds is not None else ([0] if QUICK else [0, 1, 2])
     steps = args.steps or (2_000 if QUICK else 50_000)
-    starts = min(10_000, steps // 4)
+    settings = dict(
+        total_steps=steps, learning_starts=min(10_000, steps // 4),
+        learning_rate=args.learning_rate, adam_eps=args.adam_eps, v_min=args.v_min,
+        v_max=args.v_max, num_bins=args.num_bins, sigma_ratio=args.sigma_ratio,
+        padded=args.padded, init_value=args.init_value,
+    )  # fmt: skip
     for loss in losses:
-        late = []
+        areas, late = [], []
         for seed in seeds:
-            log = train(Config(loss=loss, seed=seed, total_steps=steps, learning_starts=starts))
+            log = train(Config(loss=loss, seed=seed, **settings))
+            areas.append(area(log, steps))
             rets = [
                 r
                 for r, e in zip(log["episode_returns"], log["episode_end_steps"])
@@ -221,8 +269,9 @@ def main(argv: list[str]) -> None:
             ]
             late.append(float(np.mean(rets)) if rets else float("nan"))
         print(
-            f"{loss:>16}: last-quarter mean episode return {np.nanmean(late):6.1f} "
-            f"over seeds {seeds} ({[round(x, 1) for x in late]})"
+            f"{loss:>16} at learning rate {args.learning_rate:g}: area {np.mean(areas):6.1f}, "
+            f"last-quarter return {np.nanmean(late):6.1f} over seeds {seeds} "
+            f"(areas {[round(x, 1) for x in areas]})"
         )
 
 
