@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import gzip
+import hashlib
+import io
 import json
 import os
 import platform
+import subprocess
 import sys
 import time
 from collections.abc import Callable, Iterable, Iterator
@@ -51,26 +55,133 @@ def environment() -> dict[str, Any]:
     return info
 
 
+#: the compressed runs file of a sweep, beside its per-run cache: ``results/<name>/runs.jsonl.gz``
+RUNS_FILE = "runs.jsonl.gz"
+#: the ``environment()`` fields that say which software made a run (not when or how loaded)
+VERSION_KEYS = (
+    "python",
+    "torch",
+    "numpy",
+    "platform",
+    "stable_baselines3",
+    "gymnasium",
+    "minatar",
+    "sklearn",
+    "hlgauss_torch",
+)
+
+
+def versions() -> dict[str, Any]:
+    """The software versions of ``environment()``, recorded with each run in a runs file."""
+    env = environment()
+    return {k: env[k] for k in VERSION_KEYS if k in env}
+
+
+def _canonical(record: dict[str, Any]) -> str:
+    # NaN != NaN, so records are compared by their JSON text (key order included)
+    return json.dumps(record, separators=(",", ":"))
+
+
+def _filename_order(key: str) -> str:
+    # the order the per-run files were always read in (``sorted(glob("*.json"))``): the
+    # bootstrap draws follow the record order, so the summaries depend on it
+    return key + ".json"
+
+
 class RawStore:
-    """One JSON file per finished unit of work, so a killed run resumes where it stopped."""
+    """A sweep's finished runs: a per-run JSON cache and one compressed runs file.
+
+    Each finished unit of work is saved at once as ``results/<name>/raw/<key>.json`` (a
+    killed run loses at most the unit it was in); that folder is a local cache, not part of
+    the repository. ``write_runs()`` gathers every run into ``results/<name>/runs.jsonl.gz``
+    (gzip-compressed JSON lines, one ``{"key", "versions", "record"}`` row a run, in key
+    order, byte-for-byte the same for the same runs), the file the repository keeps. Reading
+    merges the two: a run in the cache replaces the runs file's row of the same key, so runs
+    copied into ``raw/`` are summarised with the rest, and a fresh clone (no cache) reads the
+    runs file alone.
+    """
 
     def __init__(self, name: str, quick: bool) -> None:
-        self.dir = RESULTS / (name + ("_quick" if quick else "")) / "raw"
+        self.name = name + ("_quick" if quick else "")
+        self.root = RESULTS / self.name
+        self.dir = self.root / "raw"
+        self.runs_path = self.root / RUNS_FILE
         self.dir.mkdir(parents=True, exist_ok=True)
+        self._rows: dict[str, dict[str, Any]] | None = None
 
     def path(self, key: str) -> Path:
         return self.dir / f"{key}.json"
 
     def has(self, key: str) -> bool:
-        return self.path(key).exists()
+        return self.path(key).exists() or key in self.rows()
 
     def save(self, key: str, record: dict[str, Any]) -> None:
         tmp = self.path(key).with_suffix(".tmp")
         tmp.write_text(json.dumps(record))
         tmp.replace(self.path(key))
 
+    def rows(self) -> dict[str, dict[str, Any]]:
+        """The runs file's rows by key (empty when there is none yet)."""
+        if self._rows is None:
+            self._rows = {row["key"]: row for row in read_runs(self.runs_path)}
+        return self._rows
+
+    def items(self) -> list[tuple[str, dict[str, Any]]]:
+        """Every run as ``(key, record)``: the runs file's, replaced or added to by the cache's."""
+        merged = {k: row["record"] for k, row in self.rows().items()}
+        for p in self.dir.glob("*.json"):
+            merged[p.stem] = json.loads(p.read_text())
+        return sorted(merged.items(), key=lambda kv: _filename_order(kv[0]))
+
     def load_all(self) -> list[dict[str, Any]]:
-        return [json.loads(p.read_text()) for p in sorted(self.dir.glob("*.json"))]
+        return [record for _, record in self.items()]
+
+    def write_runs(self, run_versions: dict[str, Any] | None = None) -> dict[str, Any]:
+        """Writes every run into the runs file; returns its path, sha256 and row count.
+
+        A row keeps the versions it was first written with while its record is unchanged;
+        a new or changed run gets ``run_versions`` (default: this process's ``versions()``).
+        The file is only rewritten when its content changes.
+        """
+        old = self.rows()
+        fresh: dict[str, Any] | None = None
+        rows = []
+        for key, record in self.items():
+            prev = old.get(key)
+            if prev is not None and _canonical(prev["record"]) == _canonical(record):
+                rows.append(prev)
+                continue
+            if run_versions is None and fresh is None:
+                fresh = versions()
+            rows.append({"key": key, "versions": run_versions or fresh, "record": record})
+        data = encode_runs(rows)
+        if not self.runs_path.exists() or self.runs_path.read_bytes() != data:
+            tmp = self.runs_path.with_suffix(".tmp")
+            tmp.write_bytes(data)
+            tmp.replace(self.runs_path)
+        self._rows = {row["key"]: row for row in rows}
+        return {
+            "file": self.runs_path.relative_to(RESULTS).as_posix(),
+            "sha256": hashlib.sha256(data).hexdigest(),
+            "rows": len(rows),
+        }
+
+
+def encode_runs(rows: list[dict[str, Any]]) -> bytes:
+    """Rows as gzip-compressed JSON lines, with no timestamp (the same rows, the same bytes)."""
+    text = "".join(json.dumps(row, separators=(",", ":")) + "\n" for row in rows)
+    buf = io.BytesIO()
+    with gzip.GzipFile(filename="", mode="wb", fileobj=buf, mtime=0, compresslevel=9) as f:
+        f.write(text.encode())
+    return buf.getvalue()
+
+
+def read_runs(path: Path) -> list[dict[str, Any]]:
+    """The rows of a runs file (``[]`` when it does not exist)."""
+    if not path.exists():
+        return []
+    with gzip.open(path, "rt") as f:
+        return [json.loads(line) for line in f if line.strip()]
 
 
 def run_pool(
@@ -104,11 +215,58 @@ def progress(items: Iterable[T], total: int | None = None, desc: str = "") -> It
     yield from tqdm(items, total=total, desc=desc)
 
 
-def write_outputs(name: str, quick: bool, payload: dict[str, Any], table_md: str) -> Path:
-    """Writes ``results/<name>.{json,md}`` (with a ``_quick`` suffix in quick mode)."""
+def git_commit() -> str | None:
+    """The checked-out commit (short hash) the results are made with, if in a git checkout."""
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "--short=10", "HEAD"],
+            cwd=Path(__file__).parent,
+            capture_output=True,
+            text=True,
+            check=True,
+        )
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    return out.stdout.strip() or None
+
+
+def partial_stem(name: str, quick: bool) -> Path:
+    """Where a summary of a subset of a sweep goes: beside the full one, never over it."""
+    return RESULTS / (name + "_partial" + ("_quick" if quick else ""))
+
+
+def write_outputs(
+    name: str,
+    quick: bool,
+    payload: dict[str, Any],
+    table_md: str,
+    store: RawStore | None = None,
+    *,
+    complete: bool = True,
+    command: str | None = None,
+) -> Path:
+    """Writes ``results/<name>.{json,md}`` (with a ``_quick`` suffix in quick mode).
+
+    With ``store``, the runs are kept once, in the store's runs file: ``payload["runs"]`` (the
+    records summarised) is replaced by the runs file's path, sha256 and row count and the
+    number of runs summarised. ``complete=False`` says the invocation summarised a subset of
+    the sweep (fewer seeds, some variants): the files go to ``results/<name>_partial.*``
+    instead, so that a complete summary is never replaced by a partial one, and the message
+    names ``command``, the invocation that rebuilds the complete one.
+    """
+    if store is not None:
+        summarised = len(payload.get("runs") or ())
+        payload["runs"] = store.write_runs() | {"summarised": summarised}
+    payload.setdefault("commit", git_commit())
     stem = RESULTS / (name + ("_quick" if quick else ""))
+    if not complete:
+        stem = partial_stem(name, quick)
+        print(
+            f"A subset of {name} was summarised: written to {stem.name}.{{json,md}}; the "
+            f"complete summary ({name}.json) is rebuilt by `{command or 'the full command'}`."
+        )
     stem.parent.mkdir(parents=True, exist_ok=True)
-    stem.with_suffix(".json").write_text(json.dumps(payload, indent=1))
+    stem.with_suffix(".json").write_text(json.dumps(payload, indent=1) + "\n")
     stem.with_suffix(".md").write_text(table_md)
     return stem
 

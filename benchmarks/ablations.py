@@ -91,6 +91,9 @@ def main(argv: list[str] | None = None) -> None:
         )
         lines.append(f"| {m} | {rep[m][0]:.3f} ± {rep[m][1]:.3f} |")
     payload = {
+        "script": "benchmarks/ablations.py",
+        "command": "python -m benchmarks.ablations",
+        "plan": {"planned": len(jobs), "done": sum(store.has("_".join(map(str, j))) for j in jobs)},
         "config": {
             "epochs": epochs,
             "seeds": list(seeds),
@@ -104,7 +107,7 @@ def main(argv: list[str] | None = None) -> None:
         "runs": recs,
         "wall_s_this_invocation": time.perf_counter() - start,
     }
-    stem = write_outputs("ablations", quick, payload, "\n".join(lines) + "\n")
+    stem = write_outputs("ablations", quick, payload, "\n".join(lines) + "\n", store)
     import matplotlib
 
     matplotlib.use("Agg")

@@ -33,13 +33,8 @@ def main(argv: list[str] | None = None) -> None:
     scales = SCALES[::2] if quick else SCALES
     torch.set_num_threads(1)
     store = RawStore("noisy_targets", quick)
-    todo = [
-        (s, sc, m)
-        for s in seeds
-        for sc in scales
-        for m in METHODS
-        if not store.has(f"{m}_{sc}_{s}")
-    ]
+    plan = [(s, sc, m) for s in seeds for sc in scales for m in METHODS]
+    todo = [(s, sc, m) for s, sc, m in plan if not store.has(f"{m}_{sc}_{s}")]
     start = time.perf_counter()
     for seed, scale, method in progress(todo, total=len(todo), desc="noisy targets"):
         x, y, xt, yt = dataset(seed)
@@ -69,6 +64,12 @@ def main(argv: list[str] | None = None) -> None:
             cells.append(f"{mu:.3f} ± {se:.3f}")
         lines.append(f"| {sc:g} | " + " | ".join(cells) + " |")
     payload = {
+        "script": "benchmarks/noisy_targets.py",
+        "command": "python -m benchmarks.noisy_targets",
+        "plan": {
+            "planned": len(plan),
+            "done": sum(store.has(f"{m}_{sc}_{s}") for s, sc, m in plan),
+        },
         "config": {
             "epochs": epochs,
             "seeds": list(seeds),
@@ -84,7 +85,7 @@ def main(argv: list[str] | None = None) -> None:
         "runs": records,
         "wall_s_this_invocation": time.perf_counter() - start,
     }
-    stem = write_outputs("noisy_targets", quick, payload, "\n".join(lines) + "\n")
+    stem = write_outputs("noisy_targets", quick, payload, "\n".join(lines) + "\n", store)
     import matplotlib
 
     matplotlib.use("Agg")

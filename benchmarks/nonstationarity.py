@@ -117,7 +117,8 @@ def main(argv: list[str] | None = None) -> None:
     seeds = range(args.seeds if args.seeds else (1 if quick else 5))
     torch.set_num_threads(1)
     store = RawStore("nonstationarity", quick)
-    todo = [(lo, s) for s in seeds for lo in LOSSES if not store.has(f"{lo}_{s}")]
+    plan = [(lo, s) for s in seeds for lo in LOSSES]
+    todo = [(lo, s) for lo, s in plan if not store.has(f"{lo}_{s}")]
     start = time.perf_counter()
     for loss_name, seed in progress(todo, total=len(todo), desc="nonstationarity"):
         store.save(f"{loss_name}_{seed}", run(loss_name, seed, steps, batch))
@@ -144,6 +145,9 @@ def main(argv: list[str] | None = None) -> None:
         cells = " | ".join(f"{m:.3f} ± {e:.3f}" for m, e in zip(s["mean"], s["sem"]))
         lines.append(f"| {lo} | {cells} | {s['seeds']} |")
     payload = {
+        "script": "benchmarks/nonstationarity.py",
+        "command": "python -m benchmarks.nonstationarity",
+        "plan": {"planned": len(plan), "done": sum(store.has(f"{lo}_{s}") for lo, s in plan)},
         "config": {
             "steps_per_phase": steps,
             "batch": batch,
@@ -158,7 +162,16 @@ def main(argv: list[str] | None = None) -> None:
         "runs": records,
         "wall_s_this_invocation": time.perf_counter() - start,
     }
-    stem = write_outputs("nonstationarity", quick, payload, "\n".join(lines) + "\n")
+    full = args.seeds in (None, 1 if quick else 5)
+    stem = write_outputs(
+        "nonstationarity",
+        quick,
+        payload,
+        "\n".join(lines) + "\n",
+        store,
+        complete=full,
+        command="python -m benchmarks.nonstationarity",
+    )
     plot(records, stem.with_suffix(".png"))
     print("\n".join(lines))
 

@@ -332,14 +332,25 @@ def main(argv: list[str] | None = None) -> None:
         g: {k: str(v) for k, v in config(g, quick)[0].items()} | {"steps": config(g, quick)[1]}
         for g in games
     }
+    full_seeds = 1 if quick else 5
+    plan = [(g, lo, s) for s in range(full_seeds) for g in games for lo in LOSSES]
+    command = "python -m benchmarks.rl_compare --no-train"
     payload = {
+        "script": "benchmarks/rl_compare.py",
+        "command": command,
+        "plan": {
+            "planned": len(plan),
+            "done": sum(store.has(f"{g.replace('/', '_')}__{lo}__{s}") for g, lo, s in plan),
+        },
         "config": {"games": games, "losses": LOSSES, "seeds": seeds, "per_game": cfgs},
         "environment": environment(),
         "summary": summary,
         "runs": records,
         "wall_s_this_invocation": time.perf_counter() - start,
     }
-    stem = write_outputs("rl_compare", quick, payload, table)
+    stem = write_outputs(
+        "rl_compare", quick, payload, table, store, complete=seeds == full_seeds, command=command
+    )
     plot(records, games, stem.with_suffix(".png"))
     print(table)
 

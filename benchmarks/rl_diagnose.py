@@ -641,8 +641,12 @@ def sweep(
 ) -> None:
     """Command line of a one-factor sweep: runs the missing (game, variant, seed), then reports.
 
-    Each finished run is saved under ``results/<name>/raw`` and skipped next time; the
-    results go to ``results/<name>.{json,md,png}`` (``<name>_quick`` in quick mode). A missing
+    Each finished run is saved under ``results/<name>/raw`` (a local cache) and skipped next
+    time; every run is then kept in ``results/<name>/runs.jsonl.gz`` (``RawStore``), from
+    which ``--no-train`` also summarises a fresh clone, and the aggregates go to
+    ``results/<name>.{json,md,png}`` (``<name>_quick`` in quick mode). An invocation for a
+    subset (``--seeds``, ``--variants`` or ``--steps`` other than the sweep's own) writes
+    ``results/<name>_partial.*`` instead, beside the complete summary. A missing
     run that one of the sweeps named in ``reuse`` already made with exactly the same game, seed,
     step budget, loss and settings is copied from there (its record says ``reused_from``)
     instead of being trained again. With ``aggregate`` the report adds, per benchmark family,
@@ -680,6 +684,19 @@ def sweep(
 
     todo = [] if args.no_train else [j for j in jobs if not current(saved.get(j[:3]))]
     todo = _reuse_runs(store, todo, reuse, quick)
+    # the whole sweep as planned, whatever subset this invocation was asked for
+    full_seeds = 1 if quick else seeds
+    plan = [
+        (g, v, s)
+        for s in range(full_seeds)
+        for v in (quick_default if quick else variants)
+        for g in games
+    ]
+    complete = (
+        set(chosen) == set(quick_default if quick else variants)
+        and n_seeds == full_seeds
+        and args.steps in (None, steps)
+    )
     start = time.perf_counter()
     run_pool(store, run_one, todo, args.workers, f"{name} runs")
     records = [
@@ -699,7 +716,12 @@ def sweep(
         ran = {k: v for k, v in baseline.items() if v in chosen}
         summary["aggregate"], lines = aggregate_losses(records, ran, games, quick, reps)
         table += "\n" + "\n".join(lines)
+    saved = {(r["game"], r["variant"], r["seed"]): r for r in store.load_all()}
+    command = f"python -m benchmarks.{name} --no-train"
     payload = {
+        "script": f"benchmarks/{name}.py",
+        "command": command,
+        "plan": {"planned": len(plan), "done": sum(current(saved.get(k)) for k in plan)},
         "config": {
             "games": games,
             "variants": {v: variants[v] for v in chosen},
@@ -719,7 +741,7 @@ def sweep(
         "runs": records,
         "wall_s_this_invocation": time.perf_counter() - start,
     }
-    stem = write_outputs(name, quick, payload, table)
+    stem = write_outputs(name, quick, payload, table, store, complete=complete, command=command)
     plot(records, stem.with_suffix(".png"), games, shown or tuple(chosen))
     print(table)
 

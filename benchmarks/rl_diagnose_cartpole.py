@@ -180,7 +180,13 @@ def main(argv: list[str] | None = None) -> None:
         window=WINDOW,
         extra_pairs=EXTRA_PAIRS,
     )
+    full_seeds, full_variants = (1, ["mse", "hl_gauss"]) if quick else (5, list(VARIANTS))
+    plan = [f"{v}__{s}" for s in range(full_seeds) for v in full_variants]
+    command = "python -m benchmarks.rl_diagnose_cartpole --no-train"
     payload = {
+        "script": "benchmarks/rl_diagnose_cartpole.py",
+        "command": command,
+        "plan": {"planned": len(plan), "done": sum(store.has(k) for k in plan)},
         "config": {
             "variants": {v: VARIANTS[v] for v in variants},
             "seeds": seeds,
@@ -192,7 +198,10 @@ def main(argv: list[str] | None = None) -> None:
         "runs": records,
         "wall_s_this_invocation": time.perf_counter() - start,
     }
-    write_outputs("rl_diagnose_cartpole", quick, payload, table)
+    complete = seeds == full_seeds and set(variants) == set(full_variants)
+    write_outputs(
+        "rl_diagnose_cartpole", quick, payload, table, store, complete=complete, command=command
+    )
     print(table)
 
 
