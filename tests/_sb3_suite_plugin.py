@@ -5,8 +5,8 @@ whose root is the installed SB3 version's sdist. It swaps the class at configura
 SB3's test modules are imported (so their ``from stable_baselines3 import DQN`` gets ``HLGaussDQN``,
 and their ``model_class == DQN`` branches take the DQN path), then keeps only the DQN cases:
 those parametrised with the swapped class, and the tests not parametrised by algorithm whose
-code uses ``DQN``, less those in :data:`LEFT_OUT`. The cases in :data:`EXTRA_KWARGS` run
-with those arguments added to their ``DQN(...)`` call.
+code uses ``DQN``, less those in :data:`LEFT_OUT` (every parametrisation of each). The cases
+in :data:`EXTRA_KWARGS` run with those arguments added to their ``DQN(...)`` call.
 
 ``test_her.py::test_performance_her[10]`` runs with ``loss="huber"`` and SB3's for-loop Adam
 (``fused=False``): it asserts 90 % success on BitFlipping-10 with HER (``n_sampled_goal=5``,
@@ -51,6 +51,9 @@ LEFT_OUT = {
     # no DQN case: deletes stable_baselines3 from sys.modules and imports it afresh, which
     # undoes the swap for the tests after it
     "test_logger.py::test_sb3_import_without_optional_deps",
+    # a throughput threshold, not a DQN behaviour: it asserts at least 100 steps a second
+    # through an environment that sleeps 1 ms a step, which a busy machine falls below
+    "test_logger.py::test_fps_logger",
 }
 
 #: arguments added to the ``DQN(...)`` calls of these cases, and why (see the module docstring)
@@ -107,7 +110,7 @@ def _extra_kwargs(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatc
 
 
 def _is_dqn_case(item: pytest.Item) -> bool:
-    if any(item.nodeid.endswith(name) for name in LEFT_OUT):
+    if any(item.nodeid.split("[", 1)[0].endswith(name) for name in LEFT_OUT):
         return False
     params = getattr(getattr(item, "callspec", None), "params", {})
     algorithms = [
