@@ -31,10 +31,14 @@ factor ``1 / (1 + Q)``, hence:
 
 The default ``max_prob = 1e-9`` keeps every change below 1e-6 relative for predictions larger
 than a thousandth of the support's span, and below the float32 rounding of the readout
-itself. It also keeps the dormant rows' gradients below Adam's ``eps`` (1e-8), so the new rows
-stay where they were put until targets reach them. Targets that the old support clipped (or
-whose HL-Gauss mass it cut off at an end) do get a different, better target: that is the
-purpose of growing.
+itself. The price of exactness is depth: the new logits start about ``log(n_new / max_prob)``
+(some 20 to 25) below the old ones' logsumexp, and take as many steps to climb as an optimizer
+needs to move them that far once targets reach the new bins; ``max_prob`` trades one against
+the other only logarithmically. Rows whose targets do not come stay dormant: their gradients
+are about ``max_prob`` times the features (Adam, which divides by ``sqrt(v) + eps``, moves
+them by about ``lr * max_prob / eps`` a step, towards even lower logits). Targets that the old
+support clipped (or whose HL-Gauss mass it cut off at an end) do get a different, better
+target: that is the purpose of growing.
 """
 
 from __future__ import annotations
@@ -100,8 +104,11 @@ def _uniform_width(name: str, values: Tensor, side: str) -> float:
     v = values.detach().to("cpu", torch.float64)
     widths = v[1:] - v[:-1]
     width = float(v[-1] - v[0]) / (v.numel() - 1)
-    eps = torch.finfo(values.dtype).eps if values.dtype.is_floating_point else 0.0
-    tol = 8.0 * max(eps, torch.finfo(torch.float64).eps) * float(v.abs().max())
+    # supports are built in float32 (a float64 copy of one keeps float32's rounding)
+    eps = torch.finfo(torch.float32).eps
+    if values.dtype.is_floating_point:
+        eps = max(eps, torch.finfo(values.dtype).eps)
+    tol = 8.0 * eps * float(v.abs().max())
     if float((widths - width).abs().max()) > tol:
         raise ValueError(
             f"cannot grow the support {side}: its {name} are not uniform (bin widths from "
