@@ -133,3 +133,52 @@ def test_launcher_trains_saves_reloads_and_enjoys(tmp_path: Path) -> None:
 
     out = run_zoo("enjoy", *common, "--no-render", "-n", "200", "--deterministic", cwd=tmp_path)
     assert "Mean reward" in out or "Episode Reward" in out
+
+
+def test_help_lists_the_commands_and_exits_0(capsys: pytest.CaptureFixture[str]) -> None:
+    for flag in ("--help", "-h"):
+        with pytest.raises(SystemExit) as e:
+            zoo.main([flag])
+        assert e.value.code == 0
+        out = capsys.readouterr().out
+        assert all(command in out for command in zoo.COMMANDS), out
+
+
+def test_unknown_or_missing_command_exits_2_with_the_usage(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    with pytest.raises(SystemExit) as e:
+        zoo.main(["trian", "--algo", "hlgauss_dqn"])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "unknown command 'trian'" in err and "usage:" in err
+    with pytest.raises(SystemExit) as e:
+        zoo.main([])
+    assert e.value.code == 2
+
+
+def test_a_module_rl_zoo3_needs_but_lacks_is_named_with_the_extra(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # rl-zoo3 imports requests and seaborn without declaring them
+    real_import = zoo.importlib.import_module
+
+    def import_module(name: str, *args: Any) -> Any:
+        if name.startswith("rl_zoo3"):
+            raise ModuleNotFoundError("No module named 'requests'", name="requests")
+        return real_import(name, *args)
+
+    monkeypatch.setattr(zoo.importlib, "import_module", import_module)
+    with pytest.raises(SystemExit) as e:
+        zoo.main(["train", "--algo", "hlgauss_dqn", "--env", "CartPole-v1"])
+    message = str(e.value.code)
+    assert "No module named 'requests'" in message, message
+    assert 'pip install "hlgauss-torch[zoo]"' in message, message
+
+
+def test_the_zoo_extra_declares_what_rl_zoo3_imports_undeclared() -> None:
+    tomllib = pytest.importorskip("tomllib")  # Python >= 3.11
+    with open(Path(__file__).resolve().parents[1] / "pyproject.toml", "rb") as f:
+        extra = tomllib.load(f)["project"]["optional-dependencies"]["zoo"]
+    names = {req.split(">")[0].split("<")[0].split("=")[0].split("[")[0] for req in extra}
+    assert {"requests", "seaborn", "scipy", "pygame", "rl_zoo3"} <= names, names
