@@ -14,8 +14,10 @@ files of ``results/<name>/raw/``. This script, for each sweep of ``SWEEPS``:
    summary sections equal the old ones; then from every run, and writes that summary, its
    table and figure in place of the old ones.
 
-It stops at the first difference. Run: ``python -m benchmarks.convert_results [--old REV]
-[--sweeps NAME ...] [--check-only]``.
+It stops at the first difference. ``--verify`` checks runs files already written against the
+files they replaced (``--old``: the last revision that had them). Run:
+``python -m benchmarks.convert_results [--old REV] [--sweeps NAME ...] [--check-only |
+--verify]``.
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ from pathlib import Path
 from typing import Any
 
 from benchmarks import _common
-from benchmarks._common import RUNS_FILE, VERSION_KEYS, RawStore, encode_runs
+from benchmarks._common import RUNS_FILE, VERSION_KEYS, RawStore, encode_runs, read_runs
 
 ROOT = Path(__file__).resolve().parents[1]
 #: every sweep whose runs were stored twice, with the arguments that only summarise it
@@ -133,6 +135,26 @@ def same_numbers(name: str, old: dict[str, Any], new: dict[str, Any]) -> None:
             raise SystemExit(f"{name}: the rebuilt '{section}' differs from the committed one")
 
 
+def summarised_keys(old: dict[str, Any], records: dict[str, dict[str, Any]]) -> list[str]:
+    """The keys of the runs an old summary embedded, found among ``records``.
+
+    rl_compare's summary recomputes each run's area from its episodes (``auc``): that field
+    is left out of the match, and the rebuilt summary, which recomputes it, checks it.
+    """
+    by_text: dict[str, str] = {}
+    for key, rec in records.items():
+        by_text.setdefault(_text({k: v for k, v in rec.items() if k != "auc"}), key)
+    used = []
+    for run in old["runs"]:
+        found = by_text.get(_text({k: v for k, v in run.items() if k != "auc"}))
+        if found is None:
+            raise SystemExit(f"a run of the old summary is in no per-run file: {run}")
+        used.append(found)
+    if len(set(used)) != len(used):
+        raise SystemExit("the old summary embeds a run twice")
+    return used
+
+
 def convert(name: str, rev: str, check_only: bool) -> str:
     """Converts and checks one sweep; returns a line for the report."""
     old, old_raw = old_files(rev, name)
@@ -148,22 +170,9 @@ def convert(name: str, rev: str, check_only: bool) -> str:
     env = old["environment"]
     run_versions = {k: env[k] for k in VERSION_KEYS if k in env}
     rows = [{"key": k, "versions": run_versions, "record": r} for k, r in records.items()]
-    # every run the old summary embedded is one of them (rl_compare's summary recomputes
-    # each run's area from its episodes: that field is left out here, and the rebuilt
-    # summary below, which recomputes it the same way, checks it)
-    by_text: dict[str, str] = {}
-    for key, rec in records.items():
-        by_text.setdefault(_text({k: v for k, v in rec.items() if k != "auc"}), key)
-    used = []
-    for run in old["runs"]:
-        found = by_text.get(_text({k: v for k, v in run.items() if k != "auc"}))
-        if found is None:
-            raise SystemExit(f"{name}: a run of the old summary is in no per-run file: {run}")
-        used.append(found)
-    if len(set(used)) != len(used):
-        raise SystemExit(f"{name}: the old summary embeds a run twice")
+    used = set(summarised_keys(old, records))
     # the summary rebuilt from the runs file alone, on the old summary's runs, has its numbers
-    subset = [row for row in rows if row["key"] in set(used)]
+    subset = [row for row in rows if row["key"] in used]
     rebuilt = summarise_fresh(name, {name: subset})
     same_numbers(name, old, json.loads(rebuilt[".json"].read_text()))
     line = (
@@ -179,9 +188,30 @@ def convert(name: str, rev: str, check_only: bool) -> str:
     store.runs_path.write_bytes(encode_runs(rows))
     for ext, path in rebuilt.items():
         shutil.copy(path, _common.RESULTS / f"{name}{ext}")
-    written = RawStore(name, quick=False).items()
-    if [(k, _text(r)) for k, r in written] != [(k, _text(r)) for k, r in records.items()]:
+    if _text(read_runs(store.runs_path)) != _text(rows):
         raise SystemExit(f"{name}: the runs file does not read back as the runs written")
+    return line
+
+
+def verify(name: str, rev: str, numbers: bool = True) -> str:
+    """Checks the runs file of ``name`` against the files it replaced, as they were at ``rev``.
+
+    Every old per-run file's record is a row, unchanged; every run the old summary embedded
+    is a row; with ``numbers``, the summary rebuilt from those rows alone has the old
+    summary's numbers.
+    """
+    old, old_raw = old_files(rev, name)
+    rows = read_runs(_common.RESULTS / name / RUNS_FILE)
+    records = {row["key"]: row["record"] for row in rows}
+    lost = [k for k, r in old_raw.items() if k not in records or _text(records[k]) != _text(r)]
+    if lost:
+        raise SystemExit(f"{name}: {len(lost)} runs of {rev} are not in the runs file: {lost[:3]}")
+    used = set(summarised_keys(old, records))
+    line = f"{name}: all {len(old_raw)} runs of {rev} and the {len(used)} it summarised are rows"
+    if numbers:
+        rebuilt = summarise_fresh(name, {name: [row for row in rows if row["key"] in used]})
+        same_numbers(name, old, json.loads(rebuilt[".json"].read_text()))
+        line += "; rebuilt from them, the summary has the same numbers"
     return line
 
 
@@ -191,9 +221,15 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--old", default="HEAD", help="the revision whose summaries embed the runs")
     ap.add_argument("--sweeps", nargs="*", default=list(SWEEPS), choices=list(SWEEPS))
     ap.add_argument("--check-only", action="store_true", help="check, write nothing")
+    ap.add_argument(
+        "--verify", action="store_true", help="check the runs files against the files of --old"
+    )
     args = ap.parse_args(argv)
-    report = [convert(name, args.old, args.check_only) for name in args.sweeps]
-    print("\n".join(report))
+    if args.verify:
+        lines = [verify(name, args.old) for name in args.sweeps]
+    else:
+        lines = [convert(name, args.old, args.check_only) for name in args.sweeps]
+    print("\n".join(lines))
 
 
 if __name__ == "__main__":

@@ -152,7 +152,7 @@ MEASURED = (
         ("hl_gauss_w1", "mse_w1"),
     ),
     Row(
-        "the same, MSE through the categorical head (`mse_categorical`), both at 1e-3",
+        "MinAtar (2 games), MSE on the categorical head (`mse_categorical`) vs MSE, both at 1e-3",
         "50k steps",
         "rl_diagnose",
         ("summary", "effects", "MinAtar", "mse_categorical_lr1e-3_vs_mse_lr1e-3", "area"),
@@ -259,7 +259,7 @@ def measured_figure(path: Path = FIGURE) -> None:
 
     groups = [[r for r in MEASURED if r.probability], [r for r in MEASURED if not r.probability]]
     fig, axes = plt.subplots(
-        2, 1, figsize=(7.5, 5.2), gridspec_kw={"height_ratios": [len(g) for g in groups]}
+        2, 1, figsize=(9.5, 5.2), gridspec_kw={"height_ratios": [len(g) for g in groups]}
     )
     for ax, rows, ref, label in zip(
         axes, groups, (0.5, 0.0), ("P(HL-Gauss > MSE) on the area", "relative effect on the area")
@@ -272,7 +272,9 @@ def measured_figure(path: Path = FIGURE) -> None:
             ax.errorbar(scale * est, i, xerr=xerr, fmt="o", color="C0", capsize=3)
         ax.axvline(scale * ref, color="grey", lw=0.8, ls="--")
         ax.set_yticks(range(len(rows)))
-        ax.set_yticklabels([f"{r.setting} ({r.budget})" for r in rows], fontsize=7)
+        ax.set_yticklabels([f"{r.setting} ({r.budget})".replace("`", "") for r in rows], fontsize=7)
+        if rows[0].probability:
+            ax.set_xlim(0, 1)
         ax.invert_yaxis()
         ax.set_xlabel(label + ("" if ref else " (%)"), fontsize=8)
     fig.tight_layout()
@@ -378,7 +380,7 @@ def problems() -> list[str]:
         out.append(f"{INDEX.relative_to(ROOT)} is stale")
     for name in results_files():
         runs = summary(name).get("runs")
-        if isinstance(runs, dict):
+        if isinstance(runs, dict) and "file" in runs:
             path = RESULTS / runs["file"]
             sha = hashlib.sha256(path.read_bytes()).hexdigest() if path.exists() else None
             if sha != runs["sha256"]:
