@@ -54,9 +54,9 @@ from torch import Tensor, nn
 
 from .heads import CategoricalHead
 from .losses import C51Loss, CategoricalProjection, HLGaussLoss, TwoHotLoss
-from .support import bin_centers
+from .support import bin_centers, padded_range, return_range
 
-__all__ = ["SupportGrowth", "bins_to_cover", "grow_support"]
+__all__ = ["SupportGrowth", "bins_to_cover", "grow_support", "support_from_rewards"]
 
 CategoricalLoss = HLGaussLoss | TwoHotLoss | C51Loss
 _LOSSES = (HLGaussLoss, TwoHotLoss, C51Loss)
@@ -161,26 +161,36 @@ def _check_same_support(holder: nn.Module, loss: nn.Module) -> None:
         )
 
 
-def bins_to_cover(loss: nn.Module, low: float, high: float, *, margin: int = 0) -> tuple[int, int]:
+def bins_to_cover(
+    loss: nn.Module, low: float, high: float, *, margin: int = 0, max_bins: int | None = None
+) -> tuple[int, int]:
     """Bins to add below and above the support so that ``[low, high]`` lies inside it.
 
     The counts are those :func:`grow_support` takes: whole bins of the support's width, plus
     ``margin`` more on each side that needs growing (HL-Gauss reads values within about one
     sigma of an end inwards, so a margin of a few bins keeps the covered values clear of it).
+    With ``max_bins``, the counts are cut so that the support ends with at most that many
+    bins, shared between the two sides in proportion to what each needs; the values beyond
+    stay outside (and are clipped into the support by the losses).
 
     Args:
         loss: A loss of this package on a uniform support.
         low: The smallest value to cover.
         high: The largest value to cover (``>= low``).
         margin: Extra bins on each side that grows (``>= 0``).
+        max_bins: The most bins the support may have after growth (at least its current
+            number), or ``None`` for no cap.
 
     Returns:
         ``(below, above)``, both 0 when the support already covers ``[low, high]``.
 
     Examples:
         >>> from hlgauss_torch import HLGaussLoss
-        >>> bins_to_cover(HLGaussLoss(0.0, 10.0, 10), -0.5, 12.0, margin=1)
+        >>> loss_fn = HLGaussLoss(0.0, 10.0, 10)
+        >>> bins_to_cover(loss_fn, -0.5, 12.0, margin=1)
         (2, 3)
+        >>> bins_to_cover(loss_fn, -0.5, 12.0, margin=1, max_bins=12)
+        (0, 2)
     """
     name, values = _support_tensor(loss)
     for arg, v in (("low", low), ("high", high)):
@@ -189,13 +199,72 @@ def bins_to_cover(loss: nn.Module, low: float, high: float, *, margin: int = 0) 
     if low > high:
         raise ValueError(f"low must be <= high, got low={low}, high={high}")
     _check_count("margin", margin)
+    k = int(values.numel()) - (1 if name == "edges" else 0)
+    if max_bins is not None and _check_count("max_bins", max_bins) < k:
+        raise ValueError(
+            f"max_bins={max_bins} is below the support's {k} bins: the cap must be at least "
+            "the number of bins the support starts with"
+        )
     lo, hi = float(values[0]), float(values[-1])
     below = above = 0
     if low < lo:
         below = math.ceil((lo - low) / _uniform_width(name, values, "below")) + margin
     if high > hi:
         above = math.ceil((high - hi) / _uniform_width(name, values, "above")) + margin
+    room = math.inf if max_bins is None else max_bins - k
+    if below + above > room:
+        cut_below = int(room * below // (below + above))
+        below, above = cut_below, int(room) - cut_below
     return below, above
+
+
+def support_from_rewards(
+    reward_min: float,
+    reward_max: float,
+    gamma: float,
+    num_bins: int,
+    *,
+    horizon: int | None = None,
+    sigma_ratio: float = 0.75,
+    n_sigma: float = 5.0,
+) -> tuple[float, float]:
+    """A support ``(v_min, v_max)`` for the returns of rewards in ``[reward_min, reward_max]``.
+
+    The return bounds (:func:`~hlgauss_torch.support.return_range`), padded by ``n_sigma``
+    HL-Gauss sigmas on each side (:func:`~hlgauss_torch.support.padded_range`), so that no
+    return sits at an end, where HL-Gauss reads values inwards. Rewards that are all 0 (a
+    sparse task's first steps) give the unit range ``[-1, 1]``, padded, for growth to widen.
+
+    Args:
+        reward_min: Smallest per-step reward (finite).
+        reward_max: Largest per-step reward (finite).
+        gamma: The discount, in ``[0, 1]`` (1 needs a ``horizon``).
+        num_bins: The number of bins of the support.
+        horizon: Maximum episode length, if known.
+        sigma_ratio: HL-Gauss's sigma in bin widths (the padding's unit).
+        n_sigma: The padding, in sigmas, on each side.
+
+    Raises:
+        ValueError: A non-finite reward bound (name the support with ``v_min`` / ``v_max``
+            instead), or arguments :func:`~hlgauss_torch.support.return_range` refuses.
+
+    Examples:
+        >>> support_from_rewards(0.0, 1.0, 0.99, 51)  # CartPole: +1 a step
+        (-8.620689655, 108.620689655)
+    """
+    for name, value in (("reward_min", reward_min), ("reward_max", reward_max)):
+        if isinstance(value, bool) or not isinstance(value, numbers.Real):
+            raise TypeError(f"{name} must be a real number, got {type(value).__name__}")
+        if not math.isfinite(value):
+            raise ValueError(
+                f"{name}={value} is not finite: the returns have no bound to pick a support "
+                "from; give the support explicitly (v_min, v_max) or rewards with finite bounds"
+            )
+    if reward_min == reward_max == 0.0:
+        lo, hi = -1.0, 1.0
+    else:
+        lo, hi = return_range(float(reward_min), float(reward_max), gamma, horizon)
+    return padded_range(lo, hi, num_bins, sigma_ratio=sigma_ratio, n_sigma=n_sigma)
 
 
 # --------------------------------------------------------------------------------------------

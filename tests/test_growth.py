@@ -29,7 +29,13 @@ from hlgauss_torch import (
     HLGaussLoss,
     TwoHotLoss,
 )
-from hlgauss_torch.growth import SupportGrowth, bins_to_cover, grow_support
+from hlgauss_torch.growth import (
+    SupportGrowth,
+    bins_to_cover,
+    grow_support,
+    support_from_rewards,
+)
+from hlgauss_torch.support import padded_range
 
 pytestmark = pytest.mark.usefixtures("loss_backend")
 
@@ -522,6 +528,27 @@ def test_bins_to_cover_counts_whole_bins_plus_the_margin() -> None:
         bins_to_cover(loss, 0.0, math.inf)
     with pytest.raises(ValueError, match="margin must be >= 0"):
         bins_to_cover(loss, 0.0, 1.0, margin=-1)
+
+
+def test_bins_to_cover_shares_a_cap_between_the_sides() -> None:
+    loss = HLGaussLoss(0.0, 10.0, 10)
+    assert bins_to_cover(loss, -3.0, 13.0, max_bins=16) == (3, 3)  # room for all
+    assert bins_to_cover(loss, -3.0, 13.0, max_bins=14) == (2, 2)
+    assert bins_to_cover(loss, -1.0, 13.0, max_bins=14) == (1, 3)
+    assert bins_to_cover(loss, -1.0, 13.0, max_bins=10) == (0, 0)  # at the cap already
+    with pytest.raises(ValueError, match="max_bins=9 is below the support's 10 bins"):
+        bins_to_cover(loss, 0.0, 1.0, max_bins=9)
+
+
+def test_support_from_rewards_pads_the_return_range() -> None:
+    assert support_from_rewards(0.0, 1.0, 0.99, 51) == padded_range(0.0, 100.0, 51)
+    lo, hi = support_from_rewards(-1.0, 1.0, 0.9, 21, horizon=10, n_sigma=0.0)
+    assert (lo, hi) == pytest.approx((-6.513215599, 6.513215599))
+    assert support_from_rewards(0.0, 0.0, 0.99, 51) == padded_range(-1.0, 1.0, 51)
+    with pytest.raises(ValueError, match="reward_max=inf is not finite"):
+        support_from_rewards(0.0, math.inf, 0.99, 51)
+    with pytest.raises(ValueError, match="reward_min=nan is not finite"):
+        support_from_rewards(math.nan, 1.0, 0.99, 51)
 
 
 # ------------------------------------------------------------------------------------------
