@@ -220,7 +220,7 @@ def test_readme_test_commands_are_the_ones_ci_runs() -> None:
 def _before_conversion() -> str:
     """The last revision whose summaries embedded the runs (the parent of the conversion)."""
     out = subprocess.run(
-        ["git", "log", "-1", "--format=%H", "--diff-filter=D", "--", "benchmarks/results/*/raw"],
+        ["git", "log", "-1", "--format=%H", "--diff-filter=D", "--", "benchmarks/results/*/raw/*"],
         cwd=ROOT,
         capture_output=True,
         text=True,
