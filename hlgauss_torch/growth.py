@@ -56,7 +56,13 @@ from .heads import CategoricalHead
 from .losses import C51Loss, CategoricalProjection, HLGaussLoss, TwoHotLoss
 from .support import bin_centers, padded_range, return_range
 
-__all__ = ["SupportGrowth", "bins_to_cover", "grow_support", "support_from_rewards"]
+__all__ = [
+    "SupportGrower",
+    "SupportGrowth",
+    "bins_to_cover",
+    "grow_support",
+    "support_from_rewards",
+]
 
 CategoricalLoss = HLGaussLoss | TwoHotLoss | C51Loss
 _LOSSES = (HLGaussLoss, TwoHotLoss, C51Loss)
@@ -627,3 +633,117 @@ def _grow_linear(
             _swap_in_optimizer(opt, old, new, groups, k, below, above)
         setattr(linear, name, new)
     linear.out_features = groups * (k + below + above)
+
+
+# --------------------------------------------------------------------------------------------
+# Automatic growth
+# --------------------------------------------------------------------------------------------
+
+
+class SupportGrower:
+    """Grows a support exactly whenever too many targets fall outside it, up to a bin cap.
+
+    Call :meth:`update` once in a while (e.g. once per batch of updates) with the fraction of
+    recent targets outside the support and their range. When the fraction passes
+    ``threshold``, the support grows (:func:`grow_support`) to cover the range with
+    ``margin`` bins to spare on each side that needs them, and at least ``min_step`` of its
+    bins, so that a support chasing slowly rising targets grows in few larger steps. At
+    ``max_bins`` it stops: the targets beyond are clipped into the support by the losses, and
+    :attr:`capped` says so.
+
+    Args:
+        max_bins: The most bins the support may grow to.
+        threshold: The fraction of targets outside the support above which it grows, in
+            ``[0, 1)``.
+        margin: Bins beyond the targets' range added on each side that grows (``>= 0``). The
+            default, 4, keeps the covered targets 5 HL-Gauss sigmas (0.75 bin widths each)
+            inside the ends.
+        min_step: The smallest growth on a side that grows, as a fraction of the support's
+            bins, in ``[0, 1]``.
+
+    Attributes:
+        history: One :class:`SupportGrowth` per growth, oldest first.
+        capped: Whether the last :meth:`update` wanted more bins than ``max_bins`` allowed.
+
+    Examples:
+        >>> import torch
+        >>> from torch import nn
+        >>> from hlgauss_torch import HLGaussLoss
+        >>> loss_fn, last = HLGaussLoss(0.0, 10.0, 20), nn.Linear(32, 20)
+        >>> grower = SupportGrower(max_bins=40)
+        >>> grower.update(loss_fn, last, fraction=0.2, low=0.5, high=12.3).num_bins
+        29
+        >>> grower.update(loss_fn, last, fraction=0.0, low=0.5, high=12.3) is None
+        True
+    """
+
+    def __init__(
+        self,
+        max_bins: int,
+        *,
+        threshold: float = 0.01,
+        margin: int = 4,
+        min_step: float = 0.1,
+    ) -> None:
+        self.max_bins: int = _check_count("max_bins", max_bins)
+        if not (isinstance(threshold, numbers.Real) and 0.0 <= float(threshold) < 1.0):
+            raise ValueError(f"threshold must be in [0, 1), got {threshold!r}")
+        if not (isinstance(min_step, numbers.Real) and 0.0 <= float(min_step) <= 1.0):
+            raise ValueError(f"min_step must be in [0, 1], got {min_step!r}")
+        self.threshold: float = float(threshold)
+        self.margin: int = _check_count("margin", margin)
+        self.min_step: float = float(min_step)
+        self.history: list[SupportGrowth] = []
+        self.capped: bool = False
+
+    def check(self, num_bins: int) -> None:
+        """Raises ``ValueError`` if a support of ``num_bins`` bins starts above the cap."""
+        if num_bins > self.max_bins:
+            raise ValueError(
+                f"max_bins={self.max_bins} is below the support's {num_bins} bins: the cap "
+                "must be at least the number of bins the support starts with"
+            )
+
+    def update(
+        self,
+        loss: CategoricalLoss,
+        layer: nn.Linear | CategoricalHead,
+        *,
+        fraction: float,
+        low: float,
+        high: float,
+        **growth: Any,
+    ) -> SupportGrowth | None:
+        """Grows the support if more than ``threshold`` of the targets lay outside it.
+
+        Args:
+            loss: The loss whose support grows.
+            layer: Its last layer or head, as for :func:`grow_support`.
+            fraction: The fraction of the recent targets outside the support.
+            low: The smallest recent (finite) target.
+            high: The largest recent (finite) target.
+            **growth: :func:`grow_support`'s other keyword arguments (``optimizers``,
+                ``copies``, ``logits``, ``n_outputs``, ...).
+
+        Returns:
+            The growth, or ``None`` when the support did not grow (few targets outside, or
+            none of them representable under the cap).
+        """
+        self.check(loss.num_bins)
+        self.capped = False
+        if not fraction > self.threshold or not (math.isfinite(low) and math.isfinite(high)):
+            return None
+        below, above = bins_to_cover(loss, low, high, margin=self.margin)
+        step = math.ceil(self.min_step * loss.num_bins)
+        below = max(below, step) if below else 0
+        above = max(above, step) if above else 0
+        room = self.max_bins - loss.num_bins
+        if below + above > room:
+            self.capped = True
+            cut_below = room * below // (below + above)
+            below, above = cut_below, room - cut_below
+        if below + above == 0:
+            return None
+        done = grow_support(loss, layer, below=below, above=above, **growth)
+        self.history.append(done)
+        return done

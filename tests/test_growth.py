@@ -30,6 +30,7 @@ from hlgauss_torch import (
     TwoHotLoss,
 )
 from hlgauss_torch.growth import (
+    SupportGrower,
     SupportGrowth,
     bins_to_cover,
     grow_support,
@@ -549,6 +550,83 @@ def test_support_from_rewards_pads_the_return_range() -> None:
         support_from_rewards(0.0, math.inf, 0.99, 51)
     with pytest.raises(ValueError, match="reward_min=nan is not finite"):
         support_from_rewards(math.nan, 1.0, 0.99, 51)
+
+
+# ------------------------------------------------------------------------------------------
+# SupportGrower: automatic growth up to a cap
+# ------------------------------------------------------------------------------------------
+
+
+def test_grower_grows_past_the_threshold_with_margin_and_min_step() -> None:
+    loss, layer = HLGaussLoss(0.0, 10.0, 20), nn.Linear(IN, 20)  # bins 0.5 wide
+    grower = SupportGrower(max_bins=100, threshold=0.05, margin=2, min_step=0.0)
+    assert grower.update(loss, layer, fraction=0.05, low=0.0, high=11.0) is None  # not past
+    g = grower.update(loss, layer, fraction=0.06, low=0.0, high=11.0)
+    assert g is not None and (g.below, g.above) == (0, 4)  # 2 bins to 11, then the margin
+    assert loss.max_value == pytest.approx(12.0) and layer.out_features == 24
+    stepped = SupportGrower(max_bins=100, margin=0, min_step=0.5)
+    g = stepped.update(loss, layer, fraction=0.5, low=-0.1, high=12.0)
+    assert g is not None and (g.below, g.above) == (12, 0)  # at least half the 24 bins
+    assert grower.history == [grower.history[0]] and stepped.history == [g]
+    assert not grower.capped and not stepped.capped
+
+
+def test_grower_stops_at_the_cap_and_says_so() -> None:
+    loss, layer = TwoHotLoss(0.0, 10.0, 11), nn.Linear(IN, 11)  # centres 1 apart
+    grower = SupportGrower(max_bins=15, margin=0, min_step=0.0)
+    g = grower.update(loss, layer, fraction=0.3, low=-2.0, high=16.0)
+    assert g is not None and (g.below, g.above) == (1, 3) and grower.capped  # 2:6 needed
+    assert loss.num_bins == 15
+    assert grower.update(loss, layer, fraction=0.3, low=-2.0, high=16.0) is None
+    assert grower.capped and loss.num_bins == 15 and len(grower.history) == 1
+    assert grower.update(loss, layer, fraction=0.0, low=0.0, high=1.0) is None
+    assert not grower.capped
+
+
+def test_grower_refuses_a_cap_below_the_initial_bins_and_bad_settings() -> None:
+    loss = HLGaussLoss(LO, HI, K)
+    with pytest.raises(ValueError, match="max_bins=30 is below the support's 40 bins"):
+        SupportGrower(max_bins=30).update(loss, nn.Linear(IN, K), fraction=0.5, low=0, high=20)
+    with pytest.raises(ValueError, match="max_bins=30 is below the support's 40 bins"):
+        SupportGrower(max_bins=30).check(K)
+    with pytest.raises(ValueError, match="max_bins must be >= 0"):
+        SupportGrower(max_bins=-1)
+    with pytest.raises(ValueError, match=r"threshold must be in \[0, 1\)"):
+        SupportGrower(max_bins=80, threshold=1.0)
+    with pytest.raises(ValueError, match=r"min_step must be in \[0, 1\]"):
+        SupportGrower(max_bins=80, min_step=-0.1)
+
+
+@pytest.mark.usefixtures("one_thread")
+def test_grower_keeps_rising_targets_inside_the_support() -> None:
+    """A regression whose targets climb from about 0 to about 30 on a support of [-5, 5]:
+    with the grower, the support follows and the predictions reach the targets (without it
+    they would stop at 5, 25 below)."""
+    torch.manual_seed(0)
+    loss = HLGaussLoss(-5.0, 5.0, 20)
+    net = nn.Sequential(nn.Linear(5, IN), nn.Tanh(), nn.Linear(IN, loss.num_bins))
+    opt = torch.optim.Adam(net.parameters(), lr=1e-2)
+    grower = SupportGrower(max_bins=200)
+    for t in range(600):
+        x = torch.randn(64, 5, generator=torch.Generator().manual_seed(t))
+        y = torch.tanh(x[:, 0]) + 30.0 * min(t / 300, 1.0)
+        inside = (y >= loss.min_value) & (y <= loss.max_value)
+        grower.update(
+            loss,
+            net[-1],
+            fraction=1.0 - float(inside.float().mean()),
+            low=float(y.min()),
+            high=float(y.max()),
+            optimizers=[opt],
+            logits=net(x),
+        )
+        opt.zero_grad()
+        loss(net(x), y).backward()
+        opt.step()
+    assert loss.max_value > 31.0 and len(grower.history) >= 2
+    with torch.no_grad():
+        pred = loss.value_from_logits(net(x))
+    assert float((pred - y).abs().mean()) < 1.0
 
 
 # ------------------------------------------------------------------------------------------
