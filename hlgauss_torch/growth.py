@@ -9,9 +9,13 @@ A categorical critic trained on ``[min_value, max_value]`` cannot predict a valu
 * the last layer, whose ``n_outputs * K`` output rows are laid out as ``n_outputs`` groups of
   ``K`` logits (``logits.view(B, n_outputs, K)``), gets the new rows inside each group, with
   zero weights and a bias so low that the new bins take a negligible probability (below);
-* the optimizers' state for that layer (Adam's and AdamW's moments, SGD's momentum, ...) gets
-  zeros for the new rows, the history of a row that never had a gradient, and the optimizers
-  keep pointing at the same parameter objects (their ``.data`` is replaced);
+* the layer's ``weight`` and ``bias`` become new, larger ``nn.Parameter`` objects (autograd
+  keeps a leaf's shape in the graphs that use it, so a parameter's ``.data`` cannot change
+  shape while the last step's graph lives). Each optimizer passed gets them in place of the
+  old ones in its param group, with its state for them (Adam's and AdamW's moments, SGD's
+  momentum, ...) extended by zeros for the new rows, the history of a row that never had a
+  gradient. References to the old parameters held elsewhere (an optimizer not passed, hooks
+  registered on them, a list of parameters) do not follow;
 * copies of the layer (target networks, averaged models) get the same new rows, and other
   holders of the same support (a head's centres, a separate
   :class:`~hlgauss_torch.CategoricalProjection`) the same support.
@@ -517,8 +521,8 @@ def grow_support(
         above: Bins to add over the upper end (``>= 0``).
         n_outputs: Values the layer predicts per input (e.g. one per action); by default its
             width divided by ``K``. Given, it is checked against the layer.
-        optimizers: Optimizers whose state for the layer's (and copies') parameters grows
-            with them. Parameters they hold keep their identity.
+        optimizers: Every optimizer that holds the layer's (or a copy's) parameters: each
+            gets the new parameters in the old ones' places, with its state for them grown.
         copies: Modules that follow: layers of the same shape (``nn.Linear`` or
             ``CategoricalHead``, e.g. a target network's last layer), which get the same new
             rows, and other holders of the support (a loss or
