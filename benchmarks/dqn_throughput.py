@@ -31,7 +31,7 @@ from typing import TYPE_CHECKING, Any, cast
 import torch
 
 from benchmarks._common import environment, quick_mode, write_outputs
-from hlgauss_torch.sb3.hyperparams import cartpole_dqn_kwargs, minatar_dqn_kwargs
+from hlgauss_torch.sb3 import cartpole_dqn_kwargs, minatar_dqn_kwargs
 
 if TYPE_CHECKING:
     from hlgauss_torch.sb3.dqn import DQNLoss

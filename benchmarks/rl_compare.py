@@ -32,7 +32,7 @@ import numpy as np
 
 from benchmarks._common import RawStore, environment, quick_mode, run_pool, write_outputs
 from benchmarks.stats import iqm, probability_of_improvement, stratified_bootstrap_ci
-from hlgauss_torch.sb3.hyperparams import cartpole_dqn_kwargs, minatar_dqn_kwargs
+from hlgauss_torch.sb3 import cartpole_dqn_kwargs, minatar_dqn_kwargs
 
 if TYPE_CHECKING:
     from hlgauss_torch.sb3.dqn import DQNLoss

@@ -40,8 +40,8 @@ import numpy as np
 from benchmarks._common import RawStore, environment, quick_mode, run_pool, write_outputs
 
 if TYPE_CHECKING:
+    from benchmarks._ablation_dqn import DQNLoss
     from hlgauss_torch.sb3 import HLGaussDQN
-    from hlgauss_torch.sb3.dqn import DQNLoss
 
 GAMES = ("MinAtar/SpaceInvaders-v1", "MinAtar/Breakout-v1")
 WINDOW = 5_000
@@ -105,8 +105,8 @@ def config(
     ``train_freq`` divided by it so that the updates per transition stay the same) and
     ``reward_noise`` (handled by :func:`run_one`).
     """
+    from benchmarks._ablation_dqn import cartpole_dqn_kwargs, minatar_dqn_kwargs
     from hlgauss_torch import padded_range
-    from hlgauss_torch.sb3.hyperparams import cartpole_dqn_kwargs, minatar_dqn_kwargs
 
     loss, _, overrides = spec or VARIANTS[variant]
     # the schedule and support every loss shares (what the diagnosis varies one factor of),
@@ -247,8 +247,8 @@ def run_one(job: tuple[Any, ...]) -> tuple[str, dict[str, Any]]:
     from stable_baselines3.common.monitor import Monitor
     from stable_baselines3.common.vec_env import DummyVecEnv
 
+    from benchmarks._ablation_dqn import AblationDQN as HLGaussDQN
     from benchmarks.rl_compare import make_env
-    from hlgauss_torch.sb3 import HLGaussDQN
 
     torch.set_num_threads(1)
     loss, cfg, steps = config(variant, quick, game, spec)

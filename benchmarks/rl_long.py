@@ -20,7 +20,7 @@ from __future__ import annotations
 from typing import Any
 
 from benchmarks.rl_diagnose import sweep
-from hlgauss_torch.sb3.hyperparams import minatar_dqn_kwargs
+from hlgauss_torch.sb3 import minatar_dqn_kwargs
 
 GAMES = (
     "MinAtar/Breakout-v1",

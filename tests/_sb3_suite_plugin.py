@@ -8,11 +8,10 @@ those parametrised with the swapped class, and the tests not parametrised by alg
 code uses ``DQN``, less those in :data:`LEFT_OUT` (every parametrisation of each). The cases
 in :data:`EXTRA_KWARGS` run with those arguments added to their ``DQN(...)`` call.
 
-``test_her.py::test_performance_her[10]`` runs with ``loss="huber"`` and SB3's for-loop Adam
-(``fused=False``): it asserts 90 % success on BitFlipping-10 with HER (``n_sampled_goal=5``,
-"future") after 1500 steps at ``seed=0`` with SB3's DQN hyper-parameters, and with those two
-arguments ``HLGaussDQN`` trains to SB3's ``DQN`` parameters bit for bit through its own
-``train()`` (HER's relabelled replay included), so it reaches SB3's 98 %. The threshold is a
+``test_her.py::test_performance_her[10]`` runs with ``loss="huber"``: it asserts 90 % success on
+BitFlipping-10 with HER (``n_sampled_goal=5``, "future") after 1500 steps at ``seed=0`` with
+SB3's DQN hyper-parameters, and with ``loss="huber"`` ``HLGaussDQN`` is SB3's ``DQN`` (SB3's
+network, optimizer and ``train()``), so it reaches SB3's 98 %. The threshold is a
 single-seed result even for SB3: its own ``DQN`` reaches 98 %, 62 % and 24 % at seeds 0, 1, 2,
 and fused Adam (the same update up to float rounding) 70 %, 80 %, 24 %. HL-Gauss does not reach
 it with any setting tried (success over the last 50 episodes, seeds 0, 1, 2; rewards -1 a step
@@ -28,7 +27,8 @@ and 0 at the goal, gamma 0.99, HER's relabelled transitions do not terminate at 
   steps at seed 0: 0 %, the targets drifting down to -20); ``(-100, 100)``: 30 %, 0 %, 6 %;
   ``[-10, 10]`` with sigma_ratio 3: 0 %, 0 %, 16 %;
 * Two-Hot on ``(-20, 20)``: 0 %, 0 %; while ``mse_categorical`` (the same categorical network
-  trained by MSE on its expected value) on ``(-20, 20)``: 100 %, 100 %, 100 %.
+  trained by MSE on its expected value, ``benchmarks/_ablation_dqn.py``) on ``(-20, 20)``:
+  100 %, 100 %, 100 %.
 
 So it is the cross-entropy losses, not the categorical head, the support or the HER plumbing,
 that miss this threshold; the SB3 guide records the same numbers.
@@ -58,11 +58,9 @@ LEFT_OUT = {
 
 #: arguments added to the ``DQN(...)`` calls of these cases, and why (see the module docstring)
 EXTRA_KWARGS: dict[str, dict[str, Any]] = {
-    # SB3's DQN maths and optimizer through HLGaussDQN's train(): a single-seed learning
-    # threshold that SB3's own DQN meets at this seed only, and HL-Gauss at none of its settings
-    "test_her.py::test_performance_her[10]": dict(
-        loss="huber", policy_kwargs=dict(optimizer_kwargs=dict(fused=False))
-    ),
+    # SB3's DQN itself: a single-seed learning threshold that SB3's own DQN meets at this seed
+    # only, and HL-Gauss at none of its settings
+    "test_her.py::test_performance_her[10]": dict(loss="huber"),
 }
 
 

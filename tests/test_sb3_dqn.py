@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import os
+import re
 import sys
 from typing import Any
 
@@ -20,7 +21,7 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.dqn.policies import QNetwork
 from test_sb3_common import DictEnv, collecting_logger
 
-from hlgauss_torch import C51Loss, HLGaussLoss, TwoHotLoss
+from hlgauss_torch import C51Loss, CategoricalHead, HLGaussLoss, TwoHotLoss
 from hlgauss_torch import functional as F
 from hlgauss_torch.sb3 import (
     LOSSES,
@@ -28,17 +29,13 @@ from hlgauss_torch.sb3 import (
     CategoricalQNetwork,
     HLGaussDQN,
     MinAtarCNN,
-    ScalarQNetwork,
     cartpole_dqn_kwargs,
-    clip_grad_norm,
-    make_centers,
+    minatar_dqn_kwargs,
     register_minatar_envs,
-    with_fused_adam,
 )
 from hlgauss_torch.sb3.dqn import dqn as dqn_module
-from hlgauss_torch.sb3.dqn import q_network_class
 
-CATEGORICAL = ["hl_gauss", "two_hot", "c51", "mse_categorical"]
+CATEGORICAL = ["hl_gauss", "two_hot", "c51"]
 TINY: dict[str, Any] = dict(learning_starts=40, batch_size=16, buffer_size=1000, train_freq=4)
 SMALL_NET: dict[str, Any] = dict(net_arch=[32])
 
@@ -67,11 +64,12 @@ def test_every_loss_learns_with_nstep_and_two_envs(loss: str) -> None:
     assert model.replay_buffer.n_steps == 3  # type: ignore[union-attr]
     assert keys.values["train/n_updates"] > 0
     assert np.isfinite(keys.values["train/loss"])
-    assert 0.0 <= keys.values["train/target_out_of_support"] <= 1.0
     if loss in CATEGORICAL:
+        assert 0.0 <= keys.values["train/target_out_of_support"] <= 1.0
         assert 0.0 < keys.values["train/q_entropy"] <= np.log(21) + 1e-4
-    else:
+    else:  # SB3's DQN logs
         assert "train/q_entropy" not in keys.values
+        assert "train/target_out_of_support" not in keys.values
     actions, _ = model.predict(env.reset(), deterministic=True)
     assert actions.shape == (2,)
 
@@ -85,8 +83,10 @@ def test_is_a_dqn_and_network_shapes() -> None:
     assert logits.shape == (5, 2, 11)
     q = model.q_net(obs)
     assert q.shape == (5, 2)
-    expected = (logits.softmax(-1) * model.q_net.centers).sum(-1)
+    assert isinstance(model.q_net.head, CategoricalHead)
+    expected = (logits.softmax(-1) * model.q_net.head.centers).sum(-1)
     th.testing.assert_close(q, expected)
+    th.testing.assert_close(q, model.q_net.head.value_from_logits(logits))
     # bin centres of HL-Gauss are those of HLGaussLoss on the same range
     th.testing.assert_close(model.q_net.centers, HLGaussLoss(0.0, 50.0, 11).centers)
     assert model.policy.predict(obs.numpy(), deterministic=True)[0].tolist() == (
@@ -98,53 +98,60 @@ def test_is_a_dqn_and_network_shapes() -> None:
 def test_atom_losses_use_atoms(loss: str, cls: type) -> None:
     model = tiny_dqn(loss=loss, num_bins=11)
     assert isinstance(model.policy.q_net, CategoricalQNetwork)
-    assert model.policy.q_net.layout == "atoms"
     th.testing.assert_close(model.q_net.centers, cls(0.0, 50.0, 11).centers)
+    assert model.q_net.centers[0] == 0.0 and model.q_net.centers[-1] == 50.0  # atoms at the ends
 
 
 @pytest.mark.parametrize("loss", ["mse", "huber"])
-def test_scalar_losses_use_sb3_head(loss: str) -> None:
+def test_scalar_losses_use_sb3s_q_network(loss: str) -> None:
     model = tiny_dqn(loss=loss)
     for q_net in (model.q_net, model.q_net_target):
-        assert type(q_net) is ScalarQNetwork
-        assert isinstance(q_net, QNetwork) and not isinstance(q_net, CategoricalQNetwork)
+        assert type(q_net) is QNetwork
     assert model.q_net(th.zeros(3, 4)).shape == (3, 2)
-    assert not hasattr(model.q_net, "forward_logits")
+    assert model.out_of_support is None and model._loss_fn is None
 
 
-def test_policy_builds_the_network_of_its_loss() -> None:
-    for loss in LOSSES:
-        policy = CategoricalDQNPolicy(
-            spaces.Box(-1.0, 1.0, (4,)), spaces.Discrete(2), lambda _: 1e-3, loss=loss
-        )
-        assert type(policy.q_net) is q_network_class(loss)
-        assert policy._get_constructor_parameters()["loss"] == loss
+def test_policy_builds_sb3s_network_without_centres_and_a_categorical_one_with_them() -> None:
+    args = (spaces.Box(-1.0, 1.0, (4,)), spaces.Discrete(2), lambda _: 1e-3)
+    assert type(CategoricalDQNPolicy(*args).q_net) is QNetwork
+    centers = TwoHotLoss(0.0, 1.0, 5).centers
+    policy = CategoricalDQNPolicy(*args, centers=centers)
+    assert type(policy.q_net) is type(policy.q_net_target) is CategoricalQNetwork
+    th.testing.assert_close(policy.q_net.head.centers, centers)
+    assert policy._get_constructor_parameters()["centers"] is centers
 
 
-def test_renamed_readouts_keep_their_old_names_with_a_warning() -> None:
-    q_net = tiny_dqn(loss="hl_gauss").q_net
-    logits = q_net.forward_logits(th.zeros(3, 4))
-    renamed = r"q_values_from_logits is deprecated.*\.value_from_logits"
-    with pytest.warns(DeprecationWarning, match=renamed):
-        old = q_net.q_values_from_logits(logits)
-    th.testing.assert_close(old, q_net.value_from_logits(logits))
-    th.testing.assert_close(q_net.probs_from_logits(logits), logits.softmax(-1))
-    with pytest.warns(DeprecationWarning, match=r"make_centers\(head_type=...\).*layout="):
-        centers = make_centers(0.0, 1.0, 4, head_type="atoms")
-    th.testing.assert_close(centers, make_centers(0.0, 1.0, 4, "atoms"))
+def test_the_support_is_built_once_by_the_loss_and_handed_to_the_networks(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Following num_bins from HLGaussDQN(...): one loss validates it, no centres are rebuilt."""
+    from hlgauss_torch import support
+    from hlgauss_torch.sb3.common import support as sb3_support
 
+    checked_from: list[str] = []
+    original_check = support.check_range
 
-@pytest.mark.parametrize(("head_type", "loss"), [("scalar", "mse"), ("atoms", "two_hot")])
-def test_deprecated_head_type_builds_the_same_network(head_type: str, loss: str) -> None:
-    with pytest.warns(DeprecationWarning, match="head_type"):
-        model = tiny_dqn(loss=loss, policy_kwargs=dict(head_type=head_type, **SMALL_NET))
-    assert type(model.q_net) is q_network_class(loss)
-    assert "head_type" not in model.policy_kwargs
-    with pytest.warns(DeprecationWarning, match="head_type"):
-        policy = CategoricalDQNPolicy(
-            spaces.Box(-1.0, 1.0, (4,)), spaces.Discrete(2), lambda _: 1e-3, head_type=head_type
-        )
-    assert type(policy.q_net) is q_network_class(loss)
+    def counting_check(*args: Any) -> None:
+        checked_from.append(sys._getframe(1).f_code.co_filename)
+        original_check(*args)
+
+    for module in list(sys.modules.values()):
+        if getattr(module, "check_range", None) is original_check:
+            monkeypatch.setattr(module, "check_range", counting_check)
+    built: list[Any] = []
+    original_make = sb3_support.make_loss
+
+    def counting_make(*args: Any, **kwargs: Any) -> Any:
+        built.append(original_make(*args, **kwargs))
+        return built[-1]
+
+    monkeypatch.setattr(sb3_support, "make_loss", counting_make)
+    model = tiny_dqn(loss="hl_gauss", num_bins=13)
+    assert len(built) == 1 and built[0] is model._loss_fn
+    assert checked_from and not any(f"{os.sep}sb3{os.sep}" in f for f in checked_from)
+    assert model.policy_kwargs == SMALL_NET  # the centres are not saved as policy kwargs
+    for q_net in (model.q_net, model.q_net_target):
+        assert th.equal(q_net.head.centers, model._loss_fn.centers)  # type: ignore[union-attr]
 
 
 def test_cnn_policy_on_minatar_is_one_line() -> None:
@@ -257,7 +264,6 @@ def test_loss_matches_reference(loss: str, double_q: bool) -> None:
     dones = (th.rand(b, 1, generator=gen) < 0.3).float()
     discounts = 0.99 ** th.randint(1, 4, (b, 1), generator=gen).float()  # n-step discounts
     got, target_q, current = model._loss(obs, actions, next_obs, rewards, dones, discounts)
-    assert current is not None
     entropy_sum = F.categorical_entropy(current).sum()
     _, entropy, oos, *_ = model._diagnostics(
         [got.detach()], [target_q], [entropy_sum], rewards, discounts
@@ -276,8 +282,6 @@ def test_loss_matches_reference(loss: str, double_q: bool) -> None:
         ref = HLGaussLoss(0.0, 50.0, 21)(logits, target)
     elif loss == "two_hot":
         ref = TwoHotLoss(0.0, 50.0, 21)(logits, target)
-    elif loss == "mse_categorical":
-        ref = ((logits.softmax(-1) * centers).sum(-1) - target).pow(2).mean()
     else:
         c51 = C51Loss(0.0, 50.0, 21)
         p_next = next_logits.softmax(-1)[rows, a_star]
@@ -310,8 +314,6 @@ def test_diagnostics_are_means_over_the_train_call() -> None:
     assert entropy == pytest.approx(
         -(probs * probs.log()).sum(-1).mean().item(), rel=1.3e-6, abs=1e-5
     )
-    scalar = tiny_dqn(loss="mse", num_bins=21)
-    assert scalar._diagnostics(losses, targets, [], rewards, 0.9)[1] == 0.0
 
 
 def test_many_gradient_steps_log_the_mean_entropy(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -335,101 +337,62 @@ def test_many_gradient_steps_log_the_mean_entropy(monkeypatch: pytest.MonkeyPatc
     assert logged == pytest.approx(expected, rel=1.3e-6, abs=1e-5)
 
 
-@pytest.mark.parametrize("fused", [True, False], ids=["fused-adam", "sb3-default-adam"])
-def test_huber_reproduces_sb3_dqn_exactly(fused: bool) -> None:
-    """The scalar path is SB3's DQN maths: same seed and optimizer, same parameters.
-
-    ``HLGaussDQN`` defaults to the fused Adam; with ``fused=False`` it is SB3's DQN with
-    SB3's defaults, bit for bit, and by default it is SB3's DQN given the fused Adam.
-    """
-    net = dict(SMALL_NET, optimizer_kwargs=dict(fused=True)) if fused else dict(SMALL_NET)
-    kwargs: dict[str, Any] = dict(TINY, seed=0, n_steps=2)
-    reference = DQN("MlpPolicy", "CartPole-v1", policy_kwargs=net, **kwargs)
+@pytest.mark.parametrize("n_steps", [1, 2])
+def test_huber_is_sb3s_dqn_bit_for_bit(n_steps: int) -> None:
+    """``loss="huber"``: SB3's network, optimizer and train(); same seed, same parameters."""
+    kwargs: dict[str, Any] = dict(TINY, seed=0, n_steps=n_steps, policy_kwargs=dict(SMALL_NET))
+    reference = DQN("MlpPolicy", "CartPole-v1", **kwargs)
     reference.learn(300)
-    ours_net = dict(SMALL_NET) if fused else dict(SMALL_NET, optimizer_kwargs=dict(fused=False))
-    model = HLGaussDQN("MlpPolicy", "CartPole-v1", loss="huber", policy_kwargs=ours_net, **kwargs)
-    assert model.policy.optimizer.defaults["fused"] is fused
+    model = HLGaussDQN("MlpPolicy", "CartPole-v1", loss="huber", **kwargs)
+    assert type(model.policy.optimizer) is type(reference.policy.optimizer)
+    assert model.policy.optimizer.defaults == reference.policy.optimizer.defaults
     model.learn(300)
     ours = model.policy.state_dict()
+    assert ours.keys() == reference.policy.state_dict().keys()
     for name, value in reference.policy.state_dict().items():
-        th.testing.assert_close(ours[name], value, rtol=0, atol=0)
+        assert th.equal(ours[name], value), name
 
 
-@pytest.mark.parametrize(
-    ("policy_kwargs", "fused"),
-    [
-        ({}, True),
-        ({"optimizer_kwargs": {"eps": 1e-5}}, True),
-        ({"optimizer_class": th.optim.AdamW}, True),
-        ({"optimizer_kwargs": {"fused": False}}, False),
-        ({"optimizer_kwargs": {"foreach": True}}, False),
-        ({"optimizer_kwargs": {"differentiable": True}}, False),
-        ({"optimizer_class": th.optim.RMSprop}, False),
-    ],
-)
-def test_fused_adam_is_the_default_only_where_it_changes_nothing_else(
-    policy_kwargs: dict[str, Any], fused: bool
-) -> None:
-    given = {"net_arch": [8], **policy_kwargs}
-    kwargs = with_fused_adam(given, th.device("cpu"))
-    assert given == {"net_arch": [8], **policy_kwargs}  # not modified
-    assert kwargs.get("optimizer_class") is policy_kwargs.get("optimizer_class")
-    model = tiny_dqn(loss="hl_gauss", policy_kwargs=dict(given))
-    assert bool(model.policy.optimizer.defaults.get("fused")) is fused
-    user = policy_kwargs.get("optimizer_kwargs", {})
-    assert model.policy.optimizer_kwargs == ({"fused": True, **user} if fused else user)
-    for key, value in user.items():  # the user's own optimizer arguments are kept
-        assert model.policy.optimizer.defaults[key] == value
+def test_mse_is_sb3s_dqn_train_with_only_the_loss_line_changed() -> None:
+    from stable_baselines3.dqn.dqn import DQN as SB3DQN
+    from test_sb3_upstream import normalized_source
+
+    def lines(method: Any) -> list[str]:  # without trailing comments (lint directives)
+        return [re.sub(r"\s+#.*$", "", line) for line in normalized_source(method).splitlines()]
+
+    ours, theirs = lines(HLGaussDQN._train_mse), lines(SB3DQN.train)
+    changed = [(a, b) for a, b in zip(ours[1:], theirs[1:]) if a != b]
+    assert len(ours) == len(theirs)
+    assert changed == [
+        (
+            "loss = F.mse_loss(current_q_values, target_q_values)",
+            "loss = F.smooth_l1_loss(current_q_values, target_q_values)",
+        )
+    ]
+    assert ours[0].startswith("def _train_mse(") and theirs[0].startswith("def train(")
 
 
-def test_no_fused_adam_where_the_build_cannot_run_it(monkeypatch: pytest.MonkeyPatch) -> None:
-    from hlgauss_torch.sb3.common import optim as common
+def test_mse_trains_as_sb3s_dqn_on_the_squared_error(monkeypatch: pytest.MonkeyPatch) -> None:
+    """With SB3's loss line swapped for the squared error, SB3's DQN gives the same parameters."""
+    import stable_baselines3.dqn.dqn as sb3_dqn
 
-    assert common._fused_adam_supported("cpu")  # this PyTorch (2.4+) runs it on the CPU
-    monkeypatch.setattr(common, "_fused_adam_supported", lambda device_type: False)
-    assert with_fused_adam({"net_arch": [8]}, th.device("cpu")) == {"net_arch": [8]}
+    kwargs: dict[str, Any] = dict(TINY, seed=0, policy_kwargs=dict(SMALL_NET))
+    model = HLGaussDQN("MlpPolicy", "CartPole-v1", loss="mse", **kwargs).learn(300)
+    monkeypatch.setattr(sb3_dqn.F, "smooth_l1_loss", th.nn.functional.mse_loss)
+    reference = DQN("MlpPolicy", "CartPole-v1", **kwargs).learn(300)
+    for name, value in reference.policy.state_dict().items():
+        assert th.equal(model.policy.state_dict()[name], value), name
+
+
+def test_the_optimizer_is_sb3s_unless_the_policy_kwargs_choose_another() -> None:
     model = tiny_dqn(loss="hl_gauss")
-    assert not model.policy.optimizer.defaults["fused"]
+    reference = DQN("MlpPolicy", "CartPole-v1", **TINY)
+    assert model.policy.optimizer.defaults == reference.policy.optimizer.defaults
     assert "optimizer_kwargs" not in model.policy_kwargs
-
-
-def test_fused_adam_survives_save_and_load(tmp_path: Any) -> None:
-    model = tiny_dqn(loss="hl_gauss")
-    model.learn(60)
-    model.save(tmp_path / "m")
-    loaded = HLGaussDQN.load(tmp_path / "m")
-    assert loaded.policy.optimizer.param_groups[0]["fused"] is True
-    assert loaded.policy_kwargs["optimizer_kwargs"] == {"fused": True}
-    loaded.set_env(model.get_env())
-    loaded.learn(60)  # the restored fused state trains on
-
-
-@pytest.mark.parametrize("dtype", [th.float32, th.float64])
-@pytest.mark.parametrize("scale", [1e-6, 1e-2, 1.0, 1e3])
-def test_clip_grad_norm_is_torch_bit_for_bit(dtype: th.dtype, scale: float) -> None:
-    gen = th.Generator().manual_seed(0)
-    shapes = [(32, 4), (32,), (32, 32), (32,), (102, 32), (102,), (3,)]
-    ours = [th.nn.Parameter(th.randn(s, dtype=dtype, generator=gen)) for s in shapes]
-    theirs = [th.nn.Parameter(p.detach().clone()) for p in ours]
-    for i, (a, b) in enumerate(zip(ours, theirs)):
-        if i == len(shapes) - 1:
-            continue  # a parameter without a gradient is skipped, as torch skips it
-        g = th.randn(a.shape, dtype=dtype, generator=gen) * scale
-        a.grad, b.grad = g.clone(), g.clone()
-    clip_grad_norm(ours, 10.0)
-    th.nn.utils.clip_grad_norm_(theirs, 10.0)
-    for a, b in zip(ours, theirs):
-        assert (a.grad is None) == (b.grad is None)
-        if a.grad is not None:
-            assert th.equal(a.grad, b.grad)
-    # mixed dtypes take torch's own function, with its result
-    mixed = [th.nn.Parameter(th.ones(3)), th.nn.Parameter(th.ones(2, dtype=th.float64))]
-    for p in mixed:
-        p.grad = th.full_like(p, 100.0)
-    clip_grad_norm(mixed, 1.0)
-    total = th.cat([p.grad.double().reshape(-1) for p in mixed]).norm()
-    assert abs(float(total) - 1.0) < 1e-5
-    clip_grad_norm([th.nn.Parameter(th.ones(2))], 1.0)  # no gradients: nothing to do
+    net = dict(SMALL_NET, optimizer_class=th.optim.RMSprop, optimizer_kwargs={"alpha": 0.9})
+    chosen = tiny_dqn(loss="hl_gauss", policy_kwargs=net)
+    assert isinstance(chosen.policy.optimizer, th.optim.RMSprop)
+    assert chosen.policy.optimizer.defaults["alpha"] == 0.9
 
 
 def test_terminal_targets_are_rewards() -> None:
@@ -474,8 +437,15 @@ def test_no_host_sync_per_gradient_step(monkeypatch: pytest.MonkeyPatch) -> None
 
 
 def test_unknown_loss_names_the_choices() -> None:
-    with pytest.raises(ValueError, match=r"hl_gauss.*two_hot.*c51.*mse.*huber.*mse_categorical"):
-        HLGaussDQN("MlpPolicy", "CartPole-v1", loss="cross_entropy")  # type: ignore[arg-type]
+    choices = r"loss must be one of 'hl_gauss', 'two_hot', 'c51', 'mse', 'huber'"
+    with pytest.raises(ValueError, match=choices):
+        HLGaussDQN("MlpPolicy", "CartPole-v1", loss="mse_categorical")  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("loss", ["mse", "huber"])
+def test_double_q_with_a_scalar_loss_names_the_fix(loss: str) -> None:
+    with pytest.raises(ValueError, match=r"double_q=True needs a categorical loss.*'hl_gauss'"):
+        HLGaussDQN("MlpPolicy", "CartPole-v1", loss=loss, double_q=True)  # type: ignore[arg-type]
 
 
 @pytest.mark.parametrize(
@@ -489,17 +459,19 @@ def test_unknown_loss_names_the_choices() -> None:
         dict(sigma_ratio=0.0),
         dict(v_min=float("nan")),
         dict(v_min=0.0, policy_kwargs=dict(v_min=1.0)),
-        dict(loss="c51", policy_kwargs=dict(head_type="histogram")),
+        dict(policy_kwargs=dict(centers=th.zeros(3))),
     ],
 )
-def test_bad_arguments_raise_value_error(kwargs: dict[str, Any]) -> None:
-    with pytest.raises(ValueError):
+def test_bad_arguments_raise_an_error_naming_the_argument(kwargs: dict[str, Any]) -> None:
+    names = [k for k in kwargs if k != "policy_kwargs"] or list(kwargs["policy_kwargs"])
+    with pytest.raises((TypeError, ValueError), match="|".join(names)):
         HLGaussDQN("MlpPolicy", "CartPole-v1", **kwargs)
 
 
 def test_support_from_policy_kwargs_and_defaults() -> None:
     model = HLGaussDQN("MlpPolicy", "CartPole-v1", policy_kwargs=dict(v_min=-1.0, v_max=3.0))
     assert (model.v_min, model.v_max, model.num_bins) == (-1.0, 3.0, 51)
+    assert model.policy_kwargs == {}  # the support moved out of them
     assert model.q_net.centers[0] > -1.0 and model.q_net.centers[-1] < 3.0
     default = HLGaussDQN("MlpPolicy", "CartPole-v1")
     assert (default.v_min, default.v_max, default.num_bins, default.sigma_ratio) == (
@@ -508,7 +480,6 @@ def test_support_from_policy_kwargs_and_defaults() -> None:
         51,
         0.75,
     )
-    assert default.policy_kwargs["v_min"] == -10.0
     assert default._loss_fn.sigma == pytest.approx(0.75 * 20 / 51)  # type: ignore[union-attr]
 
 
@@ -520,10 +491,16 @@ def test_support_from_policy_kwargs_and_defaults() -> None:
 # SB3 warns on load that n_steps is "ignored" for the saved NStepReplayBuffer, but the saved
 # replay_buffer_kwargs carry n_steps: the loaded buffer is n-step (asserted below). Plain DQN too.
 @pytest.mark.filterwarnings("ignore:`n_steps=2` is ignored")
-@pytest.mark.parametrize("loss", ["hl_gauss", "c51", "huber"])
+@pytest.mark.parametrize("loss", LOSSES)
 def test_save_load_round_trip(loss: str, tmp_path: Any) -> None:
     model = tiny_dqn(
-        loss=loss, num_bins=17, v_min=-2.0, v_max=30.0, sigma=1.25, double_q=True, n_steps=2
+        loss=loss,
+        num_bins=17,
+        v_min=-2.0,
+        v_max=30.0,
+        sigma=1.25,
+        double_q=loss in CATEGORICAL,
+        n_steps=2,
     )
     model.learn(200)
     obs = np.stack([model.observation_space.sample() for _ in range(32)])
@@ -536,14 +513,17 @@ def test_save_load_round_trip(loss: str, tmp_path: Any) -> None:
     for name in ("loss", "v_min", "v_max", "num_bins", "sigma", "sigma_ratio", "double_q"):
         assert getattr(loaded, name) == getattr(model, name), name
     assert loaded.n_steps == 2
-    assert type(loaded.q_net) is type(model.q_net) is q_network_class(loss)
-    if loss != "huber":
+    assert type(loaded.q_net) is type(model.q_net)
+    assert loaded.policy_kwargs == model.policy_kwargs == SMALL_NET
+    th.testing.assert_close(loaded.q_net(th.as_tensor(obs)), model.q_net(th.as_tensor(obs)))
+    if loss in CATEGORICAL:
         th.testing.assert_close(
             loaded.q_net.forward_logits(th.as_tensor(obs)),
             model.q_net.forward_logits(th.as_tensor(obs)),
         )
     if loss == "hl_gauss":
         assert loaded._loss_fn.sigma == 1.25  # type: ignore[union-attr]
+        th.testing.assert_close(loaded.q_net.centers, model._loss_fn.centers)  # type: ignore[union-attr]
     loaded.set_env(make_vec_env("CartPole-v1", n_envs=1))
     loaded.learn(60, reset_num_timesteps=False)  # training resumes
     assert loaded.replay_buffer.n_steps == 2  # type: ignore[union-attr]
@@ -603,3 +583,24 @@ def test_a_narrow_cast_keeps_the_centres_exact() -> None:
     model.policy.to(th.bfloat16)
     for net in (model.q_net, model.q_net_target):
         assert net.centers.dtype == th.float32 and th.equal(net.centers, before)
+
+
+@pytest.mark.parametrize("recipe", [cartpole_dqn_kwargs, minatar_dqn_kwargs])
+@pytest.mark.parametrize("loss", ["", "HL-Gauss", "mse_categorical"])
+def test_recipes_refuse_an_unknown_loss_naming_the_choices(recipe: Any, loss: str) -> None:
+    with pytest.raises(ValueError, match="loss must be one of 'hl_gauss', 'two_hot', 'c51'"):
+        recipe(loss)
+
+
+@pytest.mark.parametrize("recipe", [cartpole_dqn_kwargs, minatar_dqn_kwargs])
+def test_recipes_give_every_loss_and_default_to_the_recommended_one(recipe: Any) -> None:
+    from hlgauss_torch.sb3.common.hyperparams import RECOMMENDED_LOSS
+
+    setting = "cartpole" if recipe is cartpole_dqn_kwargs else "minatar"
+    assert recipe()["loss"] == RECOMMENDED_LOSS[setting] == recipe(None)["loss"]
+    for loss in LOSSES:
+        assert recipe(loss)["loss"] == loss
+        assert (
+            recipe(loss, tuned=False)["learning_rate"]
+            == recipe("mse", tuned=False)["learning_rate"]
+        )

@@ -10,21 +10,21 @@ import pytest
 pytest.importorskip("stable_baselines3")
 
 from hlgauss_torch.sb3 import HLGaussDQN, HLGaussPPO, HLGaussSAC
-from hlgauss_torch.sb3.common import check_sigma, resolve_support
+from hlgauss_torch.sb3.common.support import make_loss
 
 NUMPY_SUPPORT = {"num_bins": np.int64(11), "v_min": np.float32(0), "v_max": np.float32(100)}
 
 
-def test_support_and_sigma_accept_numpy_scalars() -> None:
-    kwargs, v_min, v_max, k = resolve_support(None, **NUMPY_SUPPORT)  # type: ignore[arg-type]
-    assert (v_min, v_max, k) == (0.0, 100.0, 11)
-    assert all(type(kwargs[n]) in (int, float) for n in ("v_min", "v_max", "num_bins"))
-    check_sigma(np.float32(2.0), np.float64(0.75))
+def test_the_loss_accepts_numpy_scalars_and_refuses_other_types() -> None:
+    loss = make_loss(
+        "hl_gauss", sigma=np.float32(2.0), sigma_ratio=np.float64(0.75), **NUMPY_SUPPORT
+    )
+    assert loss is not None and loss.num_bins == 11 and loss.sigma == 2.0
     for bad in (True, "1.0"):
-        with pytest.raises(ValueError, match="sigma must be a real number"):
-            check_sigma(bad, 0.75)  # type: ignore[arg-type]
-    with pytest.raises(ValueError, match="num_bins must be an integer"):
-        resolve_support(None, 0.0, 1.0, np.float64(11))  # type: ignore[arg-type]
+        with pytest.raises(TypeError, match="sigma must be a real number"):
+            make_loss("hl_gauss", 0.0, 1.0, 11, sigma=bad)  # type: ignore[arg-type]
+    with pytest.raises(TypeError, match="num_bins must be an integer"):
+        make_loss("hl_gauss", 0.0, 1.0, np.float64(11))  # type: ignore[arg-type]
 
 
 @pytest.mark.parametrize(

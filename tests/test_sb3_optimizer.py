@@ -1,4 +1,4 @@
-"""The Adam default of HLGaussPPO and HLGaussSAC: fused, and SB3's own with ``fused=False``."""
+"""The optimizers of HLGaussPPO and HLGaussSAC are SB3's unless the user chooses others."""
 
 from __future__ import annotations
 
@@ -12,13 +12,6 @@ pytest.importorskip("stable_baselines3")
 from stable_baselines3 import PPO, SAC
 
 from hlgauss_torch.sb3 import HLGaussPPO, HLGaussSAC
-from hlgauss_torch.sb3.common.optim import _fused_adam_supported
-
-pytestmark = pytest.mark.skipif(
-    not _fused_adam_supported("cpu"), reason="this PyTorch build runs no fused Adam on the CPU"
-)
-
-SB3_PPO_ADAM = dict(eps=1e-5, fused=False)  # what restores SB3's PPO optimizer
 
 
 def ppo(algorithm: type[Any], **policy_kwargs: Any) -> Any:
@@ -59,40 +52,29 @@ def same_step(ours: th.optim.Optimizer, sb3: th.optim.Optimizer) -> tuple[bool, 
 
 
 @pytest.mark.parametrize("make", [ppo, sac], ids=["ppo", "sac"])
-def test_adam_is_fused_by_default_with_sb3s_other_settings(make: Any) -> None:
+def test_the_default_optimizer_is_sb3s_bit_for_bit(make: Any) -> None:
     ours = make(HLGaussPPO if make is ppo else HLGaussSAC)
     sb3 = make(PPO if make is ppo else SAC)
-    for mine, theirs in zip(optimizers(ours), optimizers(sb3)):
-        assert mine.defaults["fused"] is True
-        assert {**theirs.defaults, "fused": True} == mine.defaults  # PPO: eps=1e-5 kept
-        assert same_step(mine, theirs)[1]  # the same update up to float rounding
+    for mine, theirs in zip(optimizers(ours), optimizers(sb3), strict=True):
+        assert type(mine) is type(theirs)
+        assert mine.defaults == theirs.defaults  # PPO: SB3's eps=1e-5
+        assert same_step(mine, theirs)[0]  # bit for bit
     if make is ppo:
         assert ours.policy.optimizer.defaults["eps"] == 1e-5
-
-
-@pytest.mark.parametrize("make", [ppo, sac], ids=["ppo", "sac"])
-def test_fused_false_restores_sb3s_exact_update(make: Any) -> None:
-    adam = SB3_PPO_ADAM if make is ppo else dict(fused=False)
-    ours = make(HLGaussPPO if make is ppo else HLGaussSAC, optimizer_kwargs=adam)
-    sb3 = make(PPO if make is ppo else SAC)
-    for mine, theirs in zip(optimizers(ours), optimizers(sb3)):
-        assert mine.defaults == {**theirs.defaults, "fused": False}
-        assert same_step(mine, theirs)[0]  # bit for bit
 
 
 def test_user_optimizer_choices_are_kept() -> None:
     model = ppo(HLGaussPPO, optimizer_kwargs=dict(foreach=True))
     assert model.policy.optimizer.defaults["foreach"] is True
-    assert not model.policy.optimizer.defaults["fused"]
     assert model.policy.optimizer.defaults["eps"] == 1e-8  # SB3's rule: given kwargs, no 1e-5
     adamw = ppo(HLGaussPPO, optimizer_class=th.optim.AdamW)
     assert isinstance(adamw.policy.optimizer, th.optim.AdamW)
-    assert adamw.policy.optimizer.defaults["fused"] is True
-    assert adamw.policy.optimizer.defaults["eps"] == 1e-8  # SB3 sets 1e-5 for Adam only
+    fused = sac(HLGaussSAC, optimizer_kwargs=dict(fused=True))
+    assert all(o.defaults["fused"] is True for o in optimizers(fused))
 
 
-def test_fused_default_survives_save_and_load(tmp_path: Any) -> None:
-    model = sac(HLGaussSAC)
+def test_a_chosen_optimizer_survives_save_and_load(tmp_path: Any) -> None:
+    model = sac(HLGaussSAC, optimizer_kwargs=dict(fused=True))
     model.learn(20)
     model.save(tmp_path / "sac")
     loaded = HLGaussSAC.load(tmp_path / "sac", env=model.get_env())

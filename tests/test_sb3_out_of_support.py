@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import math
 import re
 import warnings
 from typing import Any
 
+import gymnasium as gym
 import pytest
 import torch as th
 
@@ -14,7 +16,8 @@ pytest.importorskip("stable_baselines3")
 from stable_baselines3.common.logger import KVWriter, Logger, SeqWriter
 
 from hlgauss_torch.sb3 import HLGaussDQN, HLGaussPPO, HLGaussSAC, OutOfSupportWarning
-from hlgauss_torch.sb3.common import OutOfSupportMonitor, suggest_support, target_range_stats
+from hlgauss_torch.sb3.common import OutOfSupportMonitor, suggest_support
+from hlgauss_torch.sb3.common.out_of_support import target_range_stats
 
 CLIPPED = [0.4, 0.9, 10.9, 0.0, 100.0]  # 40 % outside [-10, 10]; returns bounded by [0, 100]
 
@@ -58,10 +61,11 @@ def train_collecting(model: Any, steps: int) -> tuple[list[str], MessageCollecto
 
 def start_at_top_of_support(q_net: Any) -> None:
     """Puts every action's predicted distribution on the last bin: Q is about v_max."""
-    head = q_net.q_net[-1]
+    head = q_net.head.linear
     with th.no_grad():
         head.weight.zero_()
-        head.bias.copy_(th.tensor([0.0] * (q_net.num_bins - 1) + [30.0]).repeat(q_net.n_actions))
+        k, n_actions = q_net.head.num_bins, q_net.head.n_outputs
+        head.bias.copy_(th.tensor([0.0] * (k - 1) + [30.0]).repeat(n_actions))
 
 
 def cartpole_dqn_at_top_of_support(**support: float) -> HLGaussDQN:
@@ -116,7 +120,7 @@ def test_scalar_losses_do_not_warn() -> None:  # they do not clip their targets
     model.learning_starts, model.train_freq = 32, model.train_freq._replace(frequency=8)
     messages, collector = train_collecting(model, 64)
     assert messages == []
-    assert logged(model, collector, "train/target_out_of_support") > 0.5
+    assert "train/target_out_of_support" not in collector.values  # SB3's DQN's keys
     assert model.out_of_support is None  # nothing was clipped to report
 
 
@@ -229,6 +233,87 @@ def test_dqn_monitor_is_rebuilt_on_load(tmp_path: Any) -> None:
 def test_suggested_support_before_training_names_the_fix() -> None:
     record = HLGaussDQN("MlpPolicy", "CartPole-v1").out_of_support
     assert record is not None
-    expected = r"HLGaussDQN has not recorded any TD targets.*learn\(\)"
+    expected = r"HLGaussDQN has not recorded any finite TD targets.*learn\(\)"
     with pytest.raises(RuntimeError, match=expected):
         _ = record.suggested_support
+
+
+class RewardAt(gym.Wrapper):
+    """Replaces the reward of every step from ``start`` on with ``reward`` (e.g. NaN)."""
+
+    def __init__(self, env: gym.Env, reward: float, start: int = 0) -> None:
+        super().__init__(env)
+        self.reward, self.start, self.t = reward, start, 0
+
+    def step(self, action: Any) -> Any:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self.t += 1
+        return obs, self.reward if self.t > self.start else reward, terminated, truncated, info
+
+
+@pytest.mark.parametrize("reward", [math.nan, math.inf, -math.inf], ids=["nan", "inf", "-inf"])
+def test_dqn_trains_on_through_non_finite_rewards(reward: float) -> None:
+    """As SB3's DQN does: the warning says the targets were not finite, and learn() goes on."""
+    env = RewardAt(gym.make("CartPole-v1"), reward)
+    model = HLGaussDQN(
+        "MlpPolicy", env, learning_starts=16, batch_size=8, buffer_size=200, train_freq=4,
+        policy_kwargs=dict(net_arch=[8]), seed=0,
+    )  # fmt: skip
+    messages, _ = train_collecting(model, 64)
+    assert model.num_timesteps == 64
+    assert messages and "not finite" in messages[0] and "Suggested" not in messages[0]
+    record = model.out_of_support
+    assert record is not None and record.offending_calls >= 1
+    with pytest.raises(RuntimeError, match="has not recorded any finite TD targets"):
+        _ = record.suggested_support
+
+
+def test_sac_trains_on_through_nan_rewards() -> None:
+    env = RewardAt(gym.make("Pendulum-v1"), math.nan)
+    model = HLGaussSAC(
+        "MlpPolicy", env, learning_starts=16, batch_size=8, buffer_size=200,
+        policy_kwargs=dict(net_arch=[8]), seed=0,
+    )  # fmt: skip
+    # the first train() call, where the warning asked for a suggestion; after it the NaN
+    # critic loss has made the actor NaN, which stops SB3's own SAC as well
+    messages, _ = train_collecting(model, 17)
+    assert model.num_timesteps == 17 and model._n_updates == 1
+    assert messages and "not finite" in messages[0]
+
+
+def test_the_suggestion_covers_the_finite_targets_when_some_are_not_finite() -> None:
+    targets = th.tensor([[1.0], [math.nan], [30.0], [math.inf]])
+    rewards = th.tensor([[1.0], [math.nan], [0.0], [math.inf]])
+    stats = target_range_stats(targets, rewards, 0.9, -10.0, 10.0)
+    th.testing.assert_close(stats, th.tensor([0.75, 1.0, 30.0, 0.0, 10.0]))
+    monitor = OutOfSupportMonitor("HLGaussDQN", "TD targets", -10.0, 10.0)
+    with warnings.catch_warnings(record=True):
+        warnings.simplefilter("always")
+        message = monitor.update(stats.tolist(), num_timesteps=100)
+    assert message is not None and "v_min=0, v_max=30" in message
+    assert monitor.suggested_support == (0.0, 30.0)
+
+
+@pytest.mark.parametrize(
+    ("low", "high", "expected"),
+    [
+        (0.0, 0.0, (-1.0, 1.0)),  # never an empty support
+        (-0.0, 0.0, (-1.0, 1.0)),
+        (-1e-320, 0.0, (-1e-320, 0.0)),  # subnormal: no ZeroDivisionError
+        (0.0, 5e-324, (0.0, 5e-324)),
+        (-1.7e308, 1.7e308, (-1.7e308, 1.7e308)),
+        (-3.21e-9, 4.56e-7, (-3.3e-9, 4.6e-7)),
+    ],
+)
+def test_suggested_support_is_never_empty_and_takes_any_finite_range(
+    low: float, high: float, expected: tuple[float, float]
+) -> None:
+    got = suggest_support(low, high)
+    assert got == expected
+    assert got[0] < got[1] and got[0] <= min(low, 0.0) and got[1] >= max(high, 0.0)
+
+
+@pytest.mark.parametrize(("low", "high"), [(math.nan, 1.0), (0.0, math.inf), (2.0, 1.0)])
+def test_suggested_support_refuses_a_range_that_is_not_one(low: float, high: float) -> None:
+    with pytest.raises(ValueError, match=r"low|high"):
+        suggest_support(low, high)

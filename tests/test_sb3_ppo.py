@@ -16,10 +16,9 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
 from test_sb3_common import DictEnv, collecting_logger
 
-from hlgauss_torch import HLGaussLoss
+from hlgauss_torch import CategoricalHead, HLGaussLoss
 from hlgauss_torch.sb3 import (
     CategoricalActorCriticPolicy,
-    CategoricalValueHead,
     HLGaussPPO,
     MinAtarCNN,
 )
@@ -40,7 +39,7 @@ def test_is_a_ppo_with_categorical_critic() -> None:
     assert isinstance(model, PPO)
     policy = model.policy
     assert isinstance(policy, CategoricalActorCriticPolicy)
-    assert isinstance(policy.value_net, CategoricalValueHead)
+    assert isinstance(policy.value_net, CategoricalHead)
     obs = th.randn(6, 4)
     logits = policy.forward_value_logits(obs)
     assert logits.shape == (6, 21)
@@ -55,14 +54,8 @@ def test_is_a_ppo_with_categorical_critic() -> None:
     th.testing.assert_close(logits2, logits)
     th.testing.assert_close(log_prob2, log_prob)
     th.testing.assert_close(policy.value_net.centers, HLGaussLoss(0.0, 50.0, 21).centers)
-    renamed = r"predict_value_logits is deprecated.*\.forward_value_logits"
-    with pytest.warns(DeprecationWarning, match=renamed):
-        th.testing.assert_close(policy.predict_value_logits(obs), logits)
-    latent = th.zeros(2, policy.mlp_extractor.latent_dim_vf)
-    with pytest.warns(DeprecationWarning, match=r"Head.logits is .*\.forward_logits"):
-        th.testing.assert_close(
-            policy.value_net.logits(latent), policy.value_net.forward_logits(latent)
-        )
+    assert th.equal(policy.value_net.centers, model._loss_fn.centers)  # type: ignore[union-attr]
+    th.testing.assert_close(expected, policy.value_net.value_from_logits(logits).unsqueeze(-1))
 
 
 def test_optimizer_covers_every_parameter_and_the_new_head() -> None:
@@ -181,7 +174,8 @@ def test_save_load_round_trip(tmp_path: Any) -> None:
     )
     for name in ("v_min", "v_max", "num_bins", "sigma", "sigma_ratio", "n_steps", "batch_size"):
         assert getattr(loaded, name) == getattr(model, name), name
-    assert loaded._value_loss_fn.sigma == 2.0
+    assert loaded._loss_fn.sigma == 2.0  # type: ignore[union-attr]
+    assert loaded.policy_kwargs == model.policy_kwargs == dict(net_arch=[32])
     assert loaded.clip_range_vf(1.0) == 1.0  # type: ignore[operator,misc]
     loaded.set_env(make_vec_env("CartPole-v1", n_envs=1))
     loaded.learn(32, reset_num_timesteps=False)

@@ -13,10 +13,9 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
 from test_sb3_common import DictEnv, collecting_logger
 
-from hlgauss_torch import HLGaussLoss
+from hlgauss_torch import CategoricalHead, HLGaussLoss
 from hlgauss_torch.sb3 import (
     CategoricalContinuousCritic,
-    CategoricalSACPolicy,
     HLGaussDQN,
     HLGaussPPO,
     HLGaussSAC,
@@ -42,9 +41,13 @@ def test_is_a_sac_with_categorical_critics() -> None:
     logits = critic.forward_logits(obs, actions)
     assert len(logits) == 2 and logits[0].shape == (5, 21)
     q = critic(obs, actions)
-    th.testing.assert_close(q[0], (logits[0].softmax(-1) * critic.centers).sum(-1, keepdim=True))
+    centers = critic.heads[0].centers
+    th.testing.assert_close(q[0], (logits[0].softmax(-1) * centers).sum(-1, keepdim=True))
     th.testing.assert_close(critic.q1_forward(obs, actions), q[0])
-    th.testing.assert_close(critic.centers, HLGaussLoss(-100.0, 0.0, 21).centers)
+    th.testing.assert_close(centers, HLGaussLoss(-100.0, 0.0, 21).centers)
+    for head in (*critic.heads, *model.critic_target.heads):
+        assert isinstance(head, CategoricalHead)
+        assert th.equal(head.centers, model._loss_fn.centers)  # type: ignore[union-attr]
     in_opt = {id(p) for g in critic.optimizer.param_groups for p in g["params"]}
     assert in_opt == {id(p) for p in critic.parameters()}
 
@@ -76,7 +79,7 @@ def test_save_load_round_trip(tmp_path: Any) -> None:
     np.testing.assert_allclose(loaded.predict(obs, deterministic=True)[0], before)
     for name in ("v_min", "v_max", "num_bins", "sigma", "sigma_ratio"):
         assert getattr(loaded, name) == getattr(model, name), name
-    assert loaded._loss_fn.sigma == 3.0
+    assert loaded._loss_fn.sigma == 3.0  # type: ignore[union-attr]
     assert evaluate_policy(loaded, make_vec_env("Pendulum-v1"), n_eval_episodes=1)[0] < 0
 
 
@@ -95,11 +98,11 @@ def test_save_load_round_trip(tmp_path: Any) -> None:
     ],
 )
 def test_bad_arguments_raise_value_error(kwargs: dict[str, Any], match: str) -> None:
-    # as HLGaussDQN and HLGaussPPO: before SB3 builds the environment, naming the argument
-    with pytest.raises(ValueError, match=match):
+    # as HLGaussDQN and HLGaussPPO, naming the argument
+    with pytest.raises((TypeError, ValueError), match=match):
         HLGaussSAC("MlpPolicy", "Pendulum-v1", **kwargs)
     for other, env in ((HLGaussDQN, "CartPole-v1"), (HLGaussPPO, "CartPole-v1")):
-        with pytest.raises(ValueError, match=match):
+        with pytest.raises((TypeError, ValueError), match=match):
             other("MlpPolicy", env, **kwargs)
 
 
@@ -115,17 +118,6 @@ def test_an_sb3_policy_is_rejected_at_construction_and_on_setup() -> None:
         model._setup_model()
 
 
-def test_critics_on_another_support_are_rejected() -> None:
-    class OtherCentres(CategoricalSACPolicy):
-        def make_critic(self, features_extractor: Any = None) -> CategoricalContinuousCritic:
-            critic = super().make_critic(features_extractor)
-            critic.centers = critic.centers + 1.0
-            return critic
-
-    with pytest.raises(ValueError, match="HLGaussSAC: the policy's centres do not match"):
-        HLGaussSAC(OtherCentres, "Pendulum-v1", buffer_size=100)
-
-
 def test_cnn_policy_learns_on_an_image_env() -> None:
     # SB3's FakeImageEnv with continuous actions; 36x36 uint8 images take NatureCNN.
     from stable_baselines3.common.envs import FakeImageEnv
@@ -133,12 +125,12 @@ def test_cnn_policy_learns_on_an_image_env() -> None:
     env = FakeImageEnv(screen_height=36, screen_width=36, n_channels=1, discrete=False)
     model = tiny_sac(env, policy="CnnPolicy", policy_kwargs=dict(net_arch=[16]))
     assert type(model.critic.features_extractor).__name__ == "NatureCNN"
-    heads = [q_net[-1] for q_net in model.critic.q_networks]
-    assert all(h.out_features == 21 for h in heads)
-    before = [h.weight.detach().clone() for h in heads]
+    heads = model.critic.heads
+    assert all(h.linear.out_features == 21 for h in heads)
+    before = [h.linear.weight.detach().clone() for h in heads]
     model.learn(80)
     for head, weight in zip(heads, before):  # the categorical heads trained
-        assert not th.equal(head.weight, weight)
+        assert not th.equal(head.linear.weight, weight)
     assert isinstance(model.critic, CategoricalContinuousCritic)
     obs = env.observation_space.sample()
     action, _ = model.predict(obs, deterministic=True)
@@ -147,8 +139,7 @@ def test_cnn_policy_learns_on_an_image_env() -> None:
 
 def test_a_narrow_cast_keeps_the_centres_exact() -> None:
     model = tiny_sac()
-    before = model.critic.centers.clone()
+    head = model.critic.heads[0]
+    before = head.centers.clone()
     model.policy.half()
-    assert model.critic.centers.dtype == before.dtype and bool(
-        (model.critic.centers == before).all()
-    )
+    assert head.centers.dtype == before.dtype and bool((head.centers == before).all())

@@ -1,90 +1,98 @@
-"""Models saved with the single-module layout load: their pickles name its module paths.
+"""Saved models round-trip, and a model is never loaded onto another support than it was saved on.
 
-``tests/data/sb3_legacy/*.zip`` were saved by ``HLGaussDQN`` (``loss="hl_gauss"`` and
-``loss="mse"``, whose scalar network was the categorical class with ``head_type="scalar"``),
-``HLGaussPPO`` and ``HLGaussSAC`` when their policies lived in ``hlgauss_torch.sb3.policies``
-and ``hlgauss_torch.sb3.sac``; ``expected.json`` holds their outputs on a few observations.
+``load`` rebuilds the loss from the saved hyper-parameters; ``custom_objects`` can change them.
+A network trained on one support (C51's atoms, say) read out on another (HL-Gauss's bin
+midpoints) would be silently inconsistent, so ``load`` refuses it and says how to load it.
 """
 
 from __future__ import annotations
 
-import base64
-import json
-import zipfile
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 import torch as th
 
 pytest.importorskip("stable_baselines3")
 
-from hlgauss_torch.sb3 import (
-    CategoricalActorCriticPolicy,
-    CategoricalContinuousCritic,
-    CategoricalDQNPolicy,
-    CategoricalQNetwork,
-    CategoricalSACPolicy,
-    HLGaussDQN,
-    HLGaussPPO,
-    HLGaussSAC,
-    ScalarQNetwork,
-)
+from hlgauss_torch.sb3 import HLGaussDQN, HLGaussPPO, HLGaussSAC
 
-DATA = Path(__file__).resolve().parent / "data" / "sb3_legacy"
-EXPECTED: dict[str, Any] = json.loads((DATA / "expected.json").read_text())
+REFUSED = r"trained on another support.*custom_objects"
 
 
-def _pickled_policy_module(path: Path) -> str:
-    """The module path the saved ``policy_class`` pickle imports the class from."""
-    policy_class = json.loads(zipfile.ZipFile(path).read("data"))["policy_class"]
-    module = str(policy_class["__module__"])
-    assert module.encode() in base64.b64decode(policy_class[":serialized:"])
-    return module
+def dqn(loss: str = "c51", **kwargs: Any) -> HLGaussDQN:
+    args: dict[str, Any] = dict(
+        learning_starts=32, batch_size=16, buffer_size=500, train_freq=4, seed=0,
+        v_min=0.0, v_max=50.0, num_bins=21, policy_kwargs=dict(net_arch=[16]),
+    )  # fmt: skip
+    args.update(kwargs)
+    return HLGaussDQN("MlpPolicy", "CartPole-v1", loss=loss, **args)  # type: ignore[arg-type]
+
+
+def ppo(**kwargs: Any) -> HLGaussPPO:
+    args: dict[str, Any] = dict(n_steps=32, batch_size=32, n_epochs=1, seed=0, v_min=0.0)
+    args.update(v_max=50.0, num_bins=21, policy_kwargs=dict(net_arch=[16]), **kwargs)
+    return HLGaussPPO("MlpPolicy", "CartPole-v1", **args)
+
+
+def sac(**kwargs: Any) -> HLGaussSAC:
+    args: dict[str, Any] = dict(learning_starts=16, batch_size=8, buffer_size=100, seed=0)
+    args.update(v_min=-100.0, v_max=0.0, num_bins=21, policy_kwargs=dict(net_arch=[16]), **kwargs)
+    return HLGaussSAC("MlpPolicy", "Pendulum-v1", **args)
+
+
+MODELS = {"dqn": (dqn, 64), "ppo": (ppo, 32), "sac": (sac, 24)}
+
+
+@pytest.mark.parametrize("name", list(MODELS))
+def test_a_saved_model_loads_with_the_same_predictions(name: str, tmp_path: Path) -> None:
+    make, steps = MODELS[name]
+    model = make().learn(steps)
+    obs = np.stack([model.observation_space.sample() for _ in range(16)])
+    before, _ = model.predict(obs, deterministic=True)
+    model.save(tmp_path / "m.zip")
+    loaded = type(model).load(tmp_path / "m.zip")
+    np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], before)
+    saved, restored = model.policy.state_dict(), loaded.policy.state_dict()
+    assert saved.keys() == restored.keys()
+    for key, value in saved.items():
+        assert th.equal(restored[key], value), key
+    assert loaded.policy_kwargs == model.policy_kwargs  # no centres among them
 
 
 @pytest.mark.parametrize(
-    ("name", "q_net_class"),
-    [("dqn_hl_gauss", CategoricalQNetwork), ("dqn_mse", ScalarQNetwork)],
+    "custom_objects",
+    [{"loss": "hl_gauss"}, {"v_max": 60.0}, {"num_bins": 11}],
+    ids=["c51-as-hl_gauss", "v_max", "num_bins"],
 )
-def test_a_saved_dqn_loads_with_its_q_values(name: str, q_net_class: type) -> None:
-    path = DATA / f"{name}.zip"
-    assert _pickled_policy_module(path) == "hlgauss_torch.sb3.policies"
-    model = HLGaussDQN.load(path, device="cpu")
-    assert type(model.policy) is CategoricalDQNPolicy
-    assert type(model.q_net) is type(model.q_net_target) is q_net_class
-    assert "head_type" not in model.policy_kwargs
-    expected = EXPECTED[name]
-    q_values = model.q_net(th.tensor(expected["obs"]))
-    th.testing.assert_close(q_values, th.tensor(expected["q_values"]))
+def test_a_dqn_is_not_loaded_onto_another_support(custom_objects: Any, tmp_path: Path) -> None:
+    dqn("c51").learn(64).save(tmp_path / "c51.zip")
+    with pytest.raises(RuntimeError, match=REFUSED):
+        HLGaussDQN.load(tmp_path / "c51.zip", custom_objects=custom_objects)
 
 
-def test_a_saved_ppo_loads_with_its_values() -> None:
-    path = DATA / "ppo.zip"
-    assert _pickled_policy_module(path) == "hlgauss_torch.sb3.policies"
-    model = HLGaussPPO.load(path, device="cpu")
-    assert type(model.policy) is CategoricalActorCriticPolicy
-    expected = EXPECTED["ppo"]
-    values = model.policy.predict_values(th.tensor(expected["obs"]))
-    th.testing.assert_close(values, th.tensor(expected["values"]))
+def test_a_dqn_loads_onto_the_same_support_under_another_loss(tmp_path: Path) -> None:
+    # Two-Hot and C51 share their atoms: the same network, trained on by another loss
+    model = dqn("c51").learn(64)
+    model.save(tmp_path / "c51.zip")
+    loaded = HLGaussDQN.load(tmp_path / "c51.zip", custom_objects={"loss": "two_hot"})
+    assert loaded.loss == "two_hot"
+    obs = th.as_tensor(np.stack([model.observation_space.sample() for _ in range(8)]))
+    th.testing.assert_close(loaded.q_net(obs), model.q_net(obs))
 
 
-def test_a_saved_sac_loads_with_its_q_values() -> None:
-    path = DATA / "sac.zip"
-    assert _pickled_policy_module(path) == "hlgauss_torch.sb3.sac"
-    model = HLGaussSAC.load(path, device="cpu")
-    assert type(model.policy) is CategoricalSACPolicy
-    assert type(model.critic) is CategoricalContinuousCritic
-    expected = EXPECTED["sac"]
-    q_values = model.critic(th.tensor(expected["obs"]), th.tensor(expected["actions"]))
-    for q, want in zip(q_values, expected["q_values"], strict=True):
-        th.testing.assert_close(q, th.tensor(want))
+@pytest.mark.parametrize("name", ["ppo", "sac"])
+def test_an_actor_critic_is_not_loaded_onto_another_support(name: str, tmp_path: Path) -> None:
+    make, steps = MODELS[name]
+    model = make().learn(steps)
+    model.save(tmp_path / "m.zip")
+    with pytest.raises(RuntimeError, match=REFUSED):
+        type(model).load(tmp_path / "m.zip", custom_objects={"v_min": -20.0})
 
 
-def test_a_reloaded_legacy_model_saves_under_the_new_paths(tmp_path: Path) -> None:
-    model = HLGaussDQN.load(DATA / "dqn_mse.zip", device="cpu")
-    model.save(tmp_path / "again.zip")
-    assert _pickled_policy_module(tmp_path / "again.zip") == "hlgauss_torch.sb3.dqn.policies"
-    again = HLGaussDQN.load(tmp_path / "again.zip", device="cpu")
-    assert type(again.q_net) is ScalarQNetwork
-    assert again.policy_kwargs["loss"] == "mse"
+def test_set_parameters_refuses_another_supports_networks() -> None:
+    source, target = dqn("c51"), dqn("hl_gauss")
+    with pytest.raises(RuntimeError, match=REFUSED):
+        target.set_parameters(source.get_parameters())
+    target.set_parameters(dqn("hl_gauss", seed=1).get_parameters())  # the same support loads

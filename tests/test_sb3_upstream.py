@@ -29,6 +29,7 @@ FOLLOWED_VERSION = "2.9.2"
 #: (our class, our method, SB3 class path, SB3 method, hash of the SB3 method's source)
 FOLLOWED: list[tuple[str, str, str, str, str]] = [
     ("HLGaussDQN", "train", "stable_baselines3.dqn.dqn:DQN", "train", "4d5b4d130368ee1c"),
+    ("HLGaussDQN", "_train_mse", "stable_baselines3.dqn.dqn:DQN", "train", "4d5b4d130368ee1c"),
     ("HLGaussDQN", "learn", "stable_baselines3.dqn.dqn:DQN", "learn", "ac511286314e7952"),
     ("HLGaussPPO", "train", "stable_baselines3.ppo.ppo:PPO", "train", "2b23409039ef2490"),
     ("HLGaussPPO", "learn", "stable_baselines3.ppo.ppo:PPO", "learn", "0c93f2611f8de800"),
@@ -65,6 +66,13 @@ FOLLOWED: list[tuple[str, str, str, str, str]] = [
     (
         "CategoricalActorCriticPolicy",
         "_latents",
+        "stable_baselines3.common.policies:ActorCriticPolicy",
+        "forward",
+        "b2ffbd3f2a0ac4c6",
+    ),
+    (
+        "CategoricalActorCriticPolicy",
+        "forward",
         "stable_baselines3.common.policies:ActorCriticPolicy",
         "forward",
         "b2ffbd3f2a0ac4c6",

@@ -21,30 +21,25 @@ except ImportError as e:  # pragma: no cover - exercised in a subprocess by the 
     ) from e
 
 from .common import (
+    LOSSES,
     MinAtarCNN,
     OutOfSupportWarning,
     cartpole_dqn_kwargs,
-    clip_grad_norm,
     default_cnn_extractor,
-    make_centers,
     minatar_dqn_kwargs,
     register_minatar_envs,
-    with_fused_adam,
 )
 from .dqn import (
-    LOSSES,
     CategoricalCnnPolicy,
     CategoricalDQNPolicy,
     CategoricalMultiInputPolicy,
     CategoricalQNetwork,
     HLGaussDQN,
-    ScalarQNetwork,
 )
 from .ppo import (
     CategoricalActorCriticCnnPolicy,
     CategoricalActorCriticPolicy,
     CategoricalMultiInputActorCriticPolicy,
-    CategoricalValueHead,
     HLGaussPPO,
 )
 from .sac import (
@@ -68,18 +63,13 @@ __all__ = [
     "CategoricalSACCnnPolicy",
     "CategoricalSACMultiInputPolicy",
     "CategoricalSACPolicy",
-    "CategoricalValueHead",
     "HLGaussDQN",
     "HLGaussPPO",
     "HLGaussSAC",
     "MinAtarCNN",
     "OutOfSupportWarning",
-    "ScalarQNetwork",
     "cartpole_dqn_kwargs",
-    "clip_grad_norm",
     "default_cnn_extractor",
-    "make_centers",
     "minatar_dqn_kwargs",
     "register_minatar_envs",
-    "with_fused_adam",
 ]

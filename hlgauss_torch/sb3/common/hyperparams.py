@@ -1,41 +1,34 @@
 """Complete DQN recipes, shared by the demo, the examples, rl-zoo3's files and the benchmarks.
 
 Each function returns a fresh ``dict`` of keyword arguments for :class:`HLGaussDQN`: the
-training schedule, the loss, the support (``v_min``, ``v_max``, ``num_bins``) and the settings
-the evidence in ``benchmarks/`` supports for that loss in that setting, so that
+training schedule, the loss, the support (``v_min``, ``v_max``, ``num_bins``) and, with
+``tuned=True``, the settings chosen for that loss in that setting, so that
 ``HLGaussDQN(policy, env, **minatar_dqn_kwargs())`` is the recommended agent.
 ``tuned=False`` gives the same schedule and support for every loss with the library's
-default loss settings: what like-for-like comparisons between losses start from.
+default loss settings: what like-for-like comparisons between losses start from. The
+measurements behind each choice are in ``benchmarks/README.md``. The rl-zoo3 files in
+``hlgauss_torch/zoo_hyperparams/`` hold the same values (``tests/test_zoo.py`` checks them).
 """
 
 from __future__ import annotations
 
 from typing import Any
 
-__all__ = ["cartpole_dqn_kwargs", "minatar_dqn_kwargs"]
+from ..._validation import check_choice
+from .support import LOSSES
 
-#: Per (setting, loss): what the one-factor diagnosis (``benchmarks/rl_diagnose.py``) found
-#: better than the shared schedule's value for that loss. The same learning-rate sweep
-#: (Adam 2.5e-4, 1e-3 and 3e-3 for every loss; 1e-2 too for MSE and HL-Gauss, worse for both)
-#: ran for every loss, and each gets its own best value: the largest area under the learning
-#: curve, the last window's return breaking ties within 5 %. On MinAtar
-#: (SpaceInvaders and Breakout, 50k steps, 3 seeds) the HL-Gauss cross-entropy needs a larger
-#: step than MSE: its area rose by 19 % [14 %, 23 %] from 1e-3 to 3e-3, where MSE's was level
-#: (+2 % [-3 %, +8 %]) and its last window fell (-7 % [-13 %, -1 %]). A wider sigma did not help
-#: HL-Gauss there (see ``benchmarks/results/rl_diagnose.md``). C51's cross-entropy also did
-#: best at 3e-3 (+6 % [-1 %, +14 %] over 1e-3).
+__all__ = ["RECOMMENDED_LOSS", "cartpole_dqn_kwargs", "minatar_dqn_kwargs"]
+
+#: Per (setting, loss): the learning rate the one-factor diagnosis
+#: (``benchmarks/rl_diagnose.py``) chose for that loss over the shared schedule's, the same
+#: sweep for every loss (results: ``benchmarks/results/rl_diagnose.md``).
 _TUNED: dict[tuple[str, str], dict[str, Any]] = {
     ("minatar", "hl_gauss"): dict(learning_rate=3e-3),
     ("minatar", "c51"): dict(learning_rate=3e-3),
     ("minatar", "mse"): dict(learning_rate=1e-3),
-    ("minatar", "mse_categorical"): dict(learning_rate=1e-3),
 }
 
-#: The loss each recipe recommends: the best measured in that setting. CartPole (rl-zoo3's
-#: schedule, 5 seeds): HL-Gauss and Two-Hot learned fastest. MinAtar (50k steps, each loss at
-#: its best learning rate): HL-Gauss at 3e-3 was level with MSE at 1e-3 (area +2 % [-4 %, +9 %],
-#: last window -10 % [-20 %, +1 %]), as was MSE on the categorical head's expected value; MSE,
-#: the simpler of equals, is recommended.
+#: The loss each recipe recommends (the reasons: ``benchmarks/README.md``).
 RECOMMENDED_LOSS = {"cartpole": "hl_gauss", "minatar": "mse"}
 
 
@@ -47,7 +40,13 @@ _SUPPORTS: dict[str, dict[str, Any]] = {
 }
 
 
-def _recipe(setting: str, loss: str, tuned: bool, schedule: dict[str, Any]) -> dict[str, Any]:
+def _recipe(
+    setting: str, loss: str | None, tuned: bool, schedule: dict[str, Any]
+) -> dict[str, Any]:
+    """``schedule`` with ``loss`` (default: the recommended one) and its support and settings."""
+    if loss is None:
+        loss = RECOMMENDED_LOSS[setting]
+    check_choice("loss", loss, LOSSES)
     extra = _TUNED.get((setting, loss), {}) if tuned else {}
     return {**schedule, "loss": loss, **_SUPPORTS[setting], **extra}
 
@@ -62,8 +61,11 @@ def cartpole_dqn_kwargs(loss: str | None = None, *, tuned: bool = True) -> dict[
     Args:
         loss: One of :data:`hlgauss_torch.sb3.LOSSES`; returned as ``loss``. Default: the
             recommended one here, ``"hl_gauss"``.
-        tuned: Add the settings the evidence supports for ``loss`` here (default); ``False``
-            gives the schedule every loss shares.
+        tuned: Add the settings chosen for ``loss`` here (default; none on CartPole);
+            ``False`` gives the schedule every loss shares.
+
+    Raises:
+        ValueError: For a ``loss`` not in :data:`~hlgauss_torch.sb3.LOSSES`, naming them.
 
     Examples:
         >>> from hlgauss_torch.sb3 import HLGaussDQN
@@ -85,7 +87,7 @@ def cartpole_dqn_kwargs(loss: str | None = None, *, tuned: bool = True) -> dict[
         exploration_final_eps=0.04,
         policy_kwargs=dict(net_arch=[256, 256]),
     )
-    return _recipe("cartpole", loss or RECOMMENDED_LOSS["cartpole"], tuned, schedule)
+    return _recipe("cartpole", loss, tuned, schedule)
 
 
 def minatar_dqn_kwargs(loss: str | None = None, *, tuned: bool = True) -> dict[str, Any]:
@@ -95,31 +97,22 @@ def minatar_dqn_kwargs(loss: str | None = None, *, tuned: bool = True) -> dict[s
     target network synced every 1000 steps, epsilon annealed to 0.01 over the first 20 % of
     training, SB3's default ``gamma=0.99``, and the paper's ``[-10, 10]`` support with 51
     bins; use with ``"CnnPolicy"`` (which picks ``MinAtarCNN``). Tuned: Adam at 3e-3 for
-    the cross-entropy losses ``"hl_gauss"`` and ``"c51"``, at 1e-3 for ``"mse"`` and
-    ``"mse_categorical"``.
+    the cross-entropy losses ``"hl_gauss"`` and ``"c51"``, at 1e-3 for ``"mse"``.
 
-    The recommended loss here is ``"mse"``: at this scale (MinAtar's small CNN, 50k steps),
-    with each loss at its own best learning rate, HL-Gauss was level with MSE but not better,
-    and MSE on the categorical head was level with both (``benchmarks/README.md``, "Why
-    HL-Gauss loses at small scale"). ``minatar_dqn_kwargs("hl_gauss")`` is HL-Gauss's best
-    recipe here: keep its learning rate, 12x the shared schedule's and 3x MSE's.
-
-    Tested at 250k steps on four MinAtar games too (``benchmarks/rl_long.py``, 5 seeds a
-    game): HL-Gauss learned modestly faster than MSE (a larger area on three games,
-    P(HL-Gauss > MSE) 0.72 [0.59, 0.84]) and ended level with it; C51 at 3e-3 fell far
-    behind on Asterix and Freeway. For runs that long pass ``learning_rate=1e-3`` with
-    ``"c51"`` (area +37 % [+28 %, +49 %] over 3e-3, still behind MSE); the recipe keeps 3e-3
-    because every loss's learning rate was chosen by the same 50k-step sweep. From about 70k
-    steps on the targets outgrow ``[-10, 10]`` (:class:`~hlgauss_torch.sb3.OutOfSupportWarning`);
-    ``v_max=20.0, num_bins=76`` (the same bin width) covered them and raised HL-Gauss's area
-    by 7 % [+3 %, +12 %]. A learning-rate check at 250k steps (2 of 3 seeds a game so far)
-    found 1e-3 best for every loss there, with HL-Gauss 32 % ahead of MSE in area.
+    The recommended loss here is ``"mse"``; ``minatar_dqn_kwargs("hl_gauss")`` is
+    HL-Gauss's recipe. Runs much longer than 50k steps produce TD targets beyond
+    ``[-10, 10]`` (:class:`~hlgauss_torch.sb3.OutOfSupportWarning` says so and suggests a
+    support). Why these choices, and how each loss fares at 50k and 250k steps:
+    ``benchmarks/README.md``.
 
     Args:
         loss: One of :data:`hlgauss_torch.sb3.LOSSES`; returned as ``loss``. Default: the
             recommended one here, ``"mse"``.
-        tuned: Add the settings the evidence supports for ``loss`` here (default); ``False``
-            gives the schedule every loss shares.
+        tuned: Add the settings chosen for ``loss`` here (default); ``False`` gives the
+            schedule every loss shares.
+
+    Raises:
+        ValueError: For a ``loss`` not in :data:`~hlgauss_torch.sb3.LOSSES`, naming them.
 
     Examples:
         >>> kwargs = minatar_dqn_kwargs()
@@ -140,4 +133,4 @@ def minatar_dqn_kwargs(loss: str | None = None, *, tuned: bool = True) -> dict[s
         exploration_fraction=0.2,
         exploration_final_eps=0.01,
     )
-    return _recipe("minatar", loss or RECOMMENDED_LOSS["minatar"], tuned, schedule)
+    return _recipe("minatar", loss, tuned, schedule)

@@ -6,6 +6,7 @@ import math
 import sys
 import warnings
 from collections.abc import Sequence
+from decimal import ROUND_CEILING, ROUND_FLOOR, Decimal
 from typing import Any
 
 import torch as th
@@ -15,7 +16,6 @@ __all__ = [
     "OUT_OF_SUPPORT_WARN_FRACTION",
     "OutOfSupportMonitor",
     "OutOfSupportWarning",
-    "ReportsOutOfSupport",
     "suggest_support",
     "target_range_stats",
 ]
@@ -66,7 +66,9 @@ def target_range_stats(
 
     Returns:
         A float32 tensor ``[fraction outside, target min, target max, return-bound min,
-        return-bound max]`` on the targets' device.
+        return-bound max]`` on the targets' device. Non-finite targets (from a NaN or infinite
+        reward) count as outside; the ranges are those of the finite values (``(inf, -inf)``
+        where there are none).
     """
     targets = targets.detach().float()
     rewards = rewards.detach().float()
@@ -75,23 +77,44 @@ def target_range_stats(
     else:
         denominator = th.full_like(rewards, 1.0 - float(discounts))
     bound = th.where(denominator > 0, rewards / denominator, rewards)
-    t_min, t_max = th.aminmax(targets)
-    b_min, b_max = th.aminmax(bound)
+    t_min, t_max = _finite_range(targets)
+    b_min, b_max = _finite_range(bound)
+    # 0 joins the bounds only where there are some: none stay (inf, -inf), not (0, 0)
+    b_min = th.where(b_min.isfinite(), b_min.clamp(max=0.0), b_min)
+    b_max = th.where(b_max.isfinite(), b_max.clamp(min=0.0), b_max)
     oos = 1.0 - ((targets >= v_min) & (targets <= v_max)).float().mean()
-    return th.stack((oos, t_min, t_max, b_min.clamp(max=0.0), b_max.clamp(min=0.0)))
+    return th.stack((oos, t_min, t_max, b_min, b_max))
+
+
+def _finite_range(values: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+    """``(min, max)`` of the finite entries of ``values``; ``(inf, -inf)`` if there are none."""
+    finite = values.isfinite()
+    low = th.where(finite, values, math.inf).amin()
+    high = th.where(finite, values, -math.inf).amax()
+    return low, high
 
 
 def _round_outwards(value: float, up: bool) -> float:
-    """``value`` rounded away from the inside of a range to two significant digits."""
-    if value == 0 or not math.isfinite(value):
+    """``value`` rounded away from the inside of a range to two significant digits.
+
+    Computed in decimal arithmetic on the shortest decimal that reads back as ``value`` (so
+    0.034 stays 0.034), so subnormal and huge values round too.
+    """
+    if value == 0:
         return value
-    step = 10.0 ** (math.floor(math.log10(abs(value))) - 1)
-    scaled = round(value / step, 9)
-    return round((math.ceil(scaled) if up else math.floor(scaled)) * step, 12)
+    exact = Decimal(repr(value))
+    step = Decimal(1).scaleb(exact.adjusted() - 1)  # a unit of the second significant digit
+    return float(exact.quantize(step, rounding=ROUND_CEILING if up else ROUND_FLOOR))
 
 
 def suggest_support(low: float, high: float) -> tuple[float, float]:
     """A round support ``(v_min, v_max)`` that contains ``[low, high]`` and 0.
+
+    Both ends are rounded outwards to two significant digits. The support is never empty:
+    where ``low`` and ``high`` are both 0 it is ``(-1, 1)``.
+
+    Raises:
+        ValueError: If ``low`` or ``high`` is not finite, or ``low > high``.
 
     Examples:
         >>> from hlgauss_torch.sb3.common import suggest_support
@@ -99,8 +122,19 @@ def suggest_support(low: float, high: float) -> tuple[float, float]:
         (0.0, 100.0)
         >>> suggest_support(-1627.3, -0.4)  # Pendulum's
         (-1700.0, 0.0)
+        >>> suggest_support(0.0, 0.0)
+        (-1.0, 1.0)
     """
-    return _round_outwards(min(low, 0.0), up=False), _round_outwards(max(high, 0.0), up=True)
+    for name, value in (("low", low), ("high", high)):
+        if not math.isfinite(value):
+            raise ValueError(f"{name} must be finite, got {value}: pass the finite range seen")
+    if low > high:
+        raise ValueError(f"low must be <= high, got low={low}, high={high}")
+    v_min = _round_outwards(min(float(low), 0.0), up=False)
+    v_max = _round_outwards(max(float(high), 0.0), up=True)
+    if v_min == v_max:  # both 0: a support must have a width
+        return -1.0, 1.0
+    return v_min, v_max
 
 
 class OutOfSupportMonitor:
@@ -153,12 +187,13 @@ class OutOfSupportMonitor:
         """A round ``(v_min, v_max)`` covering the targets and return bounds seen so far.
 
         Raises:
-            RuntimeError: Before the first :meth:`update` with finite targets.
+            RuntimeError: Before the first :meth:`update` with a finite target or return
+                bound.
         """
-        if not math.isfinite(self.target_range[0]) and not math.isfinite(self.return_bounds[0]):
+        if not self._recorded():
             raise RuntimeError(
-                f"{self.algorithm} has not recorded any {self.targets} yet: train the model "
-                "(learn()) before reading its suggested support"
+                f"{self.algorithm} has not recorded any finite {self.targets} yet: train the "
+                "model (learn()) on finite rewards before reading its suggested support"
             )
         low = min(v for v in (*self.target_range[:1], *self.return_bounds[:1]) if v < math.inf)
         high = max(v for v in (*self.target_range[1:], *self.return_bounds[1:]) if v > -math.inf)
@@ -203,55 +238,34 @@ class OutOfSupportMonitor:
             logger.warn(message)
         return message
 
+    def _recorded(self) -> bool:
+        """Whether any finite target or return bound has been recorded."""
+        return math.isfinite(self.target_range[0]) or math.isfinite(self.return_bounds[0])
+
     def _message(self, fraction: float, num_timesteps: int) -> str:
+        head = (
+            f"{self.algorithm}: {fraction:.1%} of the {self.targets} of the last train() call "
+            f"(at {num_timesteps} environment steps) lay outside the support [v_min, v_max] = "
+            f"[{self.v_min:g}, {self.v_max:g}]"
+        )
+        tail = (
+            "Warned for the 1st, 10th, 100th, ... such call; silence it with "
+            "warnings.simplefilter('ignore', hlgauss_torch.sb3.OutOfSupportWarning)."
+        )
+        if not self._recorded():
+            return (
+                f"{head} or were not finite; none of the {self.targets} or rewards seen so far "
+                "is finite (NaN or infinite: check the environment's rewards), so no support "
+                f"can be suggested. {tail}"
+            )
         v_min, v_max = self.suggested_support
         # "+ 0.0" prints -0.0 (e.g. a reward of -False) as 0
         seen = f"[{self.target_range[0] + 0.0:.4g}, {self.target_range[1] + 0.0:.4g}]"
         bounds = f"[{self.return_bounds[0] + 0.0:.4g}, {self.return_bounds[1] + 0.0:.4g}]"
         return (
-            f"{self.algorithm}: {fraction:.1%} of the {self.targets} of the last train() call "
-            f"(at {num_timesteps} environment steps) lay outside the support [v_min, v_max] = "
-            f"[{self.v_min:g}, {self.v_max:g}]; they are clipped into it, so the value estimates "
-            f"cannot leave it. The {self.targets} seen so far span {seen} (they bootstrap from "
-            f"values held inside the support) and the rewards seen bound the returns to "
-            f"{bounds}. Suggested: v_min={v_min:g}, v_max={v_max:g} (or the range that "
-            "hlgauss_torch.support.return_range gives for the rewards' bounds). Warned for the "
-            "1st, 10th, 100th, ... such call; silence it with warnings.simplefilter('ignore', "
-            "hlgauss_torch.sb3.OutOfSupportWarning)."
+            f"{head}; they are clipped into it, so the value estimates cannot leave it. The "
+            f"finite {self.targets} seen so far span {seen} (they bootstrap from values held "
+            f"inside the support) and the rewards seen bound the returns to {bounds}. "
+            f"Suggested: v_min={v_min:g}, v_max={v_max:g} (or the range that "
+            "hlgauss_torch.support.return_range gives for the rewards' bounds). " + tail
         )
-
-
-class ReportsOutOfSupport:
-    """Gives ``HLGaussDQN``, ``HLGaussPPO`` and ``HLGaussSAC`` their ``out_of_support``.
-
-    A model builds its :class:`OutOfSupportMonitor` in ``_setup_model`` (so again on
-    ``load``: the record is not saved) as ``_out_of_support``; this mixin reads it.
-    """
-
-    _out_of_support: OutOfSupportMonitor
-
-    @property
-    def out_of_support(self) -> OutOfSupportMonitor | None:
-        """What this model's ``train()`` calls saw of their targets against the support.
-
-        The record since the model was built or loaded: ``offending_calls`` (``train()``
-        calls with more than 1 % of their targets outside ``[v_min, v_max]``, the ones
-        :class:`OutOfSupportWarning` counts), ``target_range`` (the targets' ``(min, max)``
-        before clipping), ``return_bounds`` (the return bounds of the rewards seen) and
-        ``suggested_support`` (a round ``(v_min, v_max)`` covering both). ``None`` for a
-        loss that does not clip its targets (DQN's ``"mse"`` and ``"huber"``).
-
-        Examples:
-            >>> from hlgauss_torch.sb3 import HLGaussDQN
-            >>> model = HLGaussDQN("MlpPolicy", "CartPole-v1", learning_starts=64,
-            ...                    train_freq=16, seed=0).learn(256)
-            >>> model.out_of_support.offending_calls >= 0
-            True
-            >>> HLGaussDQN("MlpPolicy", "CartPole-v1", loss="mse").out_of_support is None
-            True
-        """
-        return self._out_of_support if self._clips_targets() else None
-
-    def _clips_targets(self) -> bool:
-        """Whether the loss clips its targets into the support (the categorical ones do)."""
-        return True

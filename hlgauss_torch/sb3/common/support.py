@@ -1,29 +1,35 @@
-"""The support of a categorical head: defaults, resolution, centres and argument checks."""
+"""The support of an algorithm's categorical critic: its arguments, its loss, its networks.
+
+An algorithm resolves ``v_min``, ``v_max`` and ``num_bins`` (given to it or, rl-zoo3 style, in
+``policy_kwargs``) and builds its loss with :func:`make_loss`, which validates them once. The
+loss owns the support: the algorithm hands the loss's centres to the policy it builds, and
+checks that networks it loads were trained on the same support.
+"""
 
 from __future__ import annotations
 
-import math
 from typing import Any, Literal
 
 import torch as th
-from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.save_util import load_from_zip_file
+from torch import nn
 
-from ... import _deprecation
 from ..._validation import check_choice
-from ...support import bin_centers, check_range, check_real, uniform_centers, uniform_edges
+from ...heads import CategoricalHead
+from ...losses import C51Loss, HLGaussLoss, TwoHotLoss
+from .out_of_support import OutOfSupportMonitor
 
 __all__ = [
+    "CATEGORICAL_LOSSES",
     "DEFAULT_NUM_BINS",
     "DEFAULT_SIGMA_RATIO",
     "DEFAULT_V_MAX",
     "DEFAULT_V_MIN",
-    "Layout",
-    "check_algorithm_args",
-    "check_centers",
+    "LOSSES",
+    "CategoricalAlgorithm",
+    "DQNLoss",
     "check_policy",
-    "check_sigma",
-    "check_support_args",
-    "make_centers",
+    "make_loss",
     "resolve_support",
 ]
 
@@ -32,51 +38,15 @@ DEFAULT_V_MAX = 10.0
 DEFAULT_NUM_BINS = 51
 DEFAULT_SIGMA_RATIO = 0.75
 
-#: Where the ``K`` centres lie: ``"histogram"``, the midpoints of ``K`` uniform bins (HL-Gauss);
-#: ``"atoms"``, ``K`` uniform points from ``v_min`` to ``v_max`` (Two-Hot, C51).
-Layout = Literal["histogram", "atoms"]
-_LAYOUTS: tuple[str, ...] = ("histogram", "atoms")
+#: The losses of ``HLGaussDQN``: three cross-entropies on a categorical Q-network, then the
+#: switch's off position, SB3's DQN (``"huber"``) and the paper's regression baseline
+#: (``"mse"``), both on SB3's scalar Q-network.
+DQNLoss = Literal["hl_gauss", "two_hot", "c51", "mse", "huber"]
+LOSSES: tuple[str, ...] = ("hl_gauss", "two_hot", "c51", "mse", "huber")
+#: The losses trained on a categorical network, each with its own support.
+CATEGORICAL_LOSSES: tuple[str, ...] = ("hl_gauss", "two_hot", "c51")
 
-
-@_deprecation.legacy_arguments(renamed={"head_type": "layout"})
-def make_centers(
-    v_min: float, v_max: float, num_bins: int, layout: Layout = "histogram"
-) -> th.Tensor:
-    """Values the ``num_bins`` outputs of a categorical head stand for, shape ``(K,)``.
-
-    Args:
-        v_min: Lower end of the support (value units).
-        v_max: Upper end of the support (value units), ``> v_min``.
-        num_bins: Number of bins ``K >= 2``.
-        layout: ``"histogram"`` (default): ``K`` bins with edges
-            ``linspace(v_min, v_max, K + 1)``, read out at the bin centres (HL-Gauss, as
-            :class:`~hlgauss_torch.HLGaussLoss`); ``"atoms"``: ``K`` atoms
-            ``linspace(v_min, v_max, K)`` (Two-Hot, C51).
-
-    Returns:
-        A float32 tensor of shape ``(K,)``.
-
-    Examples:
-        >>> from hlgauss_torch.sb3 import make_centers
-        >>> make_centers(0.0, 1.0, 2, "histogram")
-        tensor([0.2500, 0.7500])
-        >>> make_centers(0.0, 1.0, 2, "atoms")
-        tensor([0., 1.])
-    """
-    check_choice("layout", layout, _LAYOUTS)
-    if layout == "histogram":
-        return bin_centers(uniform_edges(v_min, v_max, num_bins))
-    return uniform_centers(v_min, v_max, num_bins)
-
-
-def check_support_args(v_min: float, v_max: float, num_bins: int, layout: str) -> None:
-    """Raises for an unknown ``layout`` or a bad range.
-
-    ``ValueError`` for the layout; ``TypeError``/``ValueError`` for the range (see
-    :func:`hlgauss_torch.support.check_range`).
-    """
-    check_choice("layout", layout, _LAYOUTS)
-    check_range(v_min, v_max, num_bins)
+_SUPPORT_KEYS = ("v_min", "v_max", "num_bins")
 
 
 def resolve_support(
@@ -84,111 +54,221 @@ def resolve_support(
     v_min: float | None,
     v_max: float | None,
     num_bins: int | None,
-) -> tuple[dict[str, Any], float, float, int]:
-    """Merges top-level support arguments into a copy of ``policy_kwargs`` and validates them.
+) -> tuple[dict[str, Any], Any, Any, Any]:
+    """Moves the support arguments out of ``policy_kwargs`` (rl-zoo3 style) and fills defaults.
 
-    A value given both ways must agree. Missing values take the paper's Atari defaults
-    (``v_min=-10, v_max=10, num_bins=51``).
+    Returns a copy of ``policy_kwargs`` without ``v_min``, ``v_max`` and ``num_bins``, and
+    those three values: the one given (as an argument or in ``policy_kwargs``) or the paper's
+    Atari default (``-10, 10, 51``). They are validated where the loss is built
+    (:func:`make_loss`).
 
     Raises:
-        ValueError: On conflicting values, ``v_min >= v_max``, non-finite ends or
-            ``num_bins < 2``.
+        ValueError: For a value given both ways with two different values, or
+            ``policy_kwargs["centers"]`` (the algorithm passes its loss's centres).
+
+    Examples:
+        >>> resolve_support({"net_arch": [64], "v_max": 100.0}, 0.0, None, None)
+        ({'net_arch': [64]}, 0.0, 100.0, 51)
     """
     kwargs = dict(policy_kwargs or {})
-    resolved: dict[str, Any] = {}
+    if "centers" in kwargs:
+        raise ValueError(
+            "policy_kwargs['centers'] is set by the algorithm from its loss: give the support "
+            "as v_min, v_max and num_bins instead"
+        )
     defaults = {"v_min": DEFAULT_V_MIN, "v_max": DEFAULT_V_MAX, "num_bins": DEFAULT_NUM_BINS}
-    for name, top in (("v_min", v_min), ("v_max", v_max), ("num_bins", num_bins)):
-        inner = kwargs.get(name)
+    values = []
+    for name, top in zip(_SUPPORT_KEYS, (v_min, v_max, num_bins)):
+        inner = kwargs.pop(name, None)
         if top is not None and inner is not None and top != inner:
             raise ValueError(
                 f"{name} is given twice with different values: {name}={top!r} and "
                 f"policy_kwargs[{name!r}]={inner!r}; pass it once"
             )
-        value = top if top is not None else inner if inner is not None else defaults[name]
-        resolved[name] = value
-    try:
-        check_range(resolved["v_min"], resolved["v_max"], resolved["num_bins"])
-    except (TypeError, ValueError) as e:  # named as the algorithms' arguments are
-        raise ValueError(str(e).replace("min_value", "v_min").replace("max_value", "v_max")) from e
-    vmin, vmax, k = float(resolved["v_min"]), float(resolved["v_max"]), int(resolved["num_bins"])
-    kwargs.update(v_min=vmin, v_max=vmax, num_bins=k)
-    return kwargs, vmin, vmax, k
+        values.append(top if top is not None else inner if inner is not None else defaults[name])
+    return kwargs, values[0], values[1], values[2]
 
 
-def check_sigma(sigma: float | None, sigma_ratio: float) -> None:
-    """Raises ``ValueError`` unless ``sigma`` (if given) and ``sigma_ratio`` are finite and > 0.
+def make_loss(
+    loss: str,
+    v_min: float,
+    v_max: float,
+    num_bins: int,
+    sigma: float | None = None,
+    sigma_ratio: float = DEFAULT_SIGMA_RATIO,
+    **loss_kwargs: Any,
+) -> nn.Module | None:
+    """The loss module ``loss`` names, on ``num_bins`` bins from ``v_min`` to ``v_max``.
 
-    NumPy scalars are accepted; bools and non-numbers raise ``ValueError`` too. The lower bound
-    relative to the bin width is checked where the loss is built.
-    """
-    for name, value in (("sigma", sigma), ("sigma_ratio", sigma_ratio)):
-        if value is None:  # sigma defaults to sigma_ratio bin widths
-            continue
-        try:
-            check_real(name, value)
-        except TypeError as e:
-            raise ValueError(str(e)) from e
-        if not (math.isfinite(value) and value > 0):
-            unit = " (value units)" if name == "sigma" else ""
-            raise ValueError(f"{name} must be a finite number > 0{unit}, got {value}")
-
-
-def check_algorithm_args(
-    algorithm: type[BaseAlgorithm],
-    policy: Any,
-    policy_kwargs: dict[str, Any] | None,
-    v_min: float | None,
-    v_max: float | None,
-    num_bins: int | None,
-    sigma: float | None,
-    sigma_ratio: float,
-) -> tuple[dict[str, Any], float, float, int]:
-    """Checks an algorithm's arguments before SB3 builds its environment (fails fast).
-
-    Returns :func:`resolve_support`'s result.
-
-    Args:
-        algorithm: The algorithm's class; a policy class must be (or subclass) its
-            ``"MlpPolicy"``.
-        policy: The ``policy`` argument: an alias (checked by SB3) or a class.
-        policy_kwargs: The ``policy_kwargs`` argument.
-        v_min: The ``v_min`` argument.
-        v_max: The ``v_max`` argument.
-        num_bins: The ``num_bins`` argument.
-        sigma: The ``sigma`` argument.
-        sigma_ratio: The ``sigma_ratio`` argument.
+    :class:`~hlgauss_torch.HLGaussLoss` (``sigma``, ``sigma_ratio``),
+    :class:`~hlgauss_torch.TwoHotLoss` or :class:`~hlgauss_torch.C51Loss`; ``None`` for the
+    scalar losses ``"mse"`` and ``"huber"``. This is where an algorithm's support is
+    validated. ``loss_kwargs`` go to the loss (e.g. ``reduction``). Inside training the
+    targets come from the networks, so the losses' NaN check (a device sync per call) is off:
+    a NaN target gives a NaN loss, which SB3 logs.
 
     Raises:
-        ValueError: For a bad ``sigma``/``sigma_ratio`` or support (see
-            :func:`check_sigma`, :func:`resolve_support`).
-        TypeError: For a policy class that is not the algorithm's ``"MlpPolicy"``.
+        ValueError: For an unknown ``loss`` (naming the choices), ``v_min >= v_max``,
+            non-finite ends, ``num_bins < 2`` or a non-positive ``sigma``/``sigma_ratio``.
+        TypeError: For ends or ``num_bins`` that are not numbers.
+
+    Examples:
+        >>> loss = make_loss("two_hot", 0.0, 100.0, 51)
+        >>> type(loss).__name__, loss.centers.shape
+        ('TwoHotLoss', torch.Size([51]))
+        >>> make_loss("huber", 0.0, 100.0, 51) is None
+        True
     """
-    check_sigma(sigma, sigma_ratio)
-    resolved = resolve_support(policy_kwargs, v_min, v_max, num_bins)
-    check_policy(algorithm.__name__, policy, algorithm.policy_aliases["MlpPolicy"], cls=True)
-    return resolved
+    check_choice("loss", loss, LOSSES)
+    if loss not in CATEGORICAL_LOSSES:
+        return None
+    try:
+        if loss == "hl_gauss":
+            return HLGaussLoss(
+                v_min,
+                v_max,
+                num_bins,
+                sigma=sigma,
+                sigma_ratio=sigma_ratio,
+                validate_args=False,
+                **loss_kwargs,
+            )
+        if loss == "two_hot":
+            return TwoHotLoss(v_min, v_max, num_bins, validate_args=False, **loss_kwargs)
+        return C51Loss(v_min, v_max, num_bins, **loss_kwargs)
+    except (TypeError, ValueError) as e:  # named as the algorithms' arguments are
+        message = str(e).replace("min_value", "v_min").replace("max_value", "v_max")
+        raise type(e)(message) from e
 
 
-def check_policy(algorithm: str, policy: Any, policy_class: type, cls: bool = False) -> None:
-    """Raises ``TypeError`` unless ``policy`` is a ``policy_class`` (or, with ``cls``, a subclass).
+def check_policy(algorithm: str, policy: Any, policy_class: type) -> None:
+    """Raises ``TypeError`` unless ``policy`` is ``policy_class``, a subclass or an instance.
 
-    ``load`` skips the constructor's checks (it passes the saved policy class), so the
-    algorithms check the policy they built too. With ``cls``, a policy given by its alias
-    (a string) passes: SB3 checks those.
+    Examples:
+        >>> check_policy("HLGaussDQN", bool, int)
+        >>> check_policy("HLGaussDQN", 1.0, int)
+        Traceback (most recent call last):
+        ...
+        TypeError: HLGaussDQN needs a int (or a subclass), got float
     """
-    if cls and not isinstance(policy, type):
-        return
-    if not (issubclass(policy, policy_class) if cls else isinstance(policy, policy_class)):
-        name = policy.__name__ if cls else type(policy).__name__
+    ok = issubclass(policy, policy_class) if isinstance(policy, type) else None
+    if ok is None:
+        ok = isinstance(policy, policy_class)
+    if not ok:
+        name = policy.__name__ if isinstance(policy, type) else type(policy).__name__
         raise TypeError(f"{algorithm} needs a {policy_class.__name__} (or a subclass), got {name}")
 
 
-def check_centers(algorithm: str, centers: th.Tensor, loss_centers: th.Tensor) -> None:
-    """Raises ``ValueError`` unless a network's centres are those of the algorithm's loss."""
-    if centers.shape != loss_centers.shape or not th.allclose(
-        centers.to(loss_centers.device), loss_centers
-    ):
-        raise ValueError(
-            f"{algorithm}: the policy's centres do not match the loss's support (v_min, v_max, "
-            "num_bins); a custom policy must build them with hlgauss_torch.sb3.make_centers"
+class CategoricalAlgorithm:
+    """What ``HLGaussDQN``, ``HLGaussPPO`` and ``HLGaussSAC`` share about their support.
+
+    ``_setup_model`` builds the loss from the saved hyper-parameters (:meth:`_make_loss`),
+    then the policy with the loss's centres (the one place they reach the networks), then
+    the out-of-support record. :meth:`set_parameters` (which ``load`` calls) refuses
+    networks saved on another support.
+    """
+
+    loss: str
+    v_min: float
+    v_max: float
+    num_bins: int
+    sigma: float | None
+    sigma_ratio: float
+    policy: nn.Module
+    policy_kwargs: dict[str, Any]
+    _loss_fn: nn.Module | None
+    _out_of_support: OutOfSupportMonitor
+    #: what the monitor calls the targets, e.g. ``"TD targets"``
+    _targets_name = "targets"
+
+    def _make_loss(self) -> nn.Module | None:
+        """The algorithm's loss on its support (:func:`make_loss`)."""
+        return make_loss(
+            self.loss, self.v_min, self.v_max, self.num_bins, self.sigma, self.sigma_ratio
         )
+
+    def _setup_model(self) -> None:
+        # load() passes the saved policy class: checked here, not only in __init__
+        policy_class = self.policy_aliases["MlpPolicy"]  # type: ignore[attr-defined]
+        check_policy(type(self).__name__, self.policy_class, policy_class)  # type: ignore[attr-defined]
+        self._loss_fn = self._make_loss()
+        kwargs = self.policy_kwargs
+        if self._loss_fn is not None:
+            # the policy's heads get the loss's centres; they are not saved as policy_kwargs
+            self.policy_kwargs = {**kwargs, "centers": self._loss_fn.centers}
+        try:
+            super()._setup_model()  # type: ignore[misc]
+        finally:
+            self.policy_kwargs = kwargs
+        if self._loss_fn is not None:
+            self._loss_fn = self._loss_fn.to(self.device)  # type: ignore[attr-defined]
+        self._out_of_support = OutOfSupportMonitor(
+            type(self).__name__, self._targets_name, self.v_min, self.v_max
+        )
+
+    @property
+    def out_of_support(self) -> OutOfSupportMonitor | None:
+        """What this model's ``train()`` calls saw of their targets against the support.
+
+        The record since the model was built or loaded: ``offending_calls`` (``train()``
+        calls with more than 1 % of their targets outside ``[v_min, v_max]``, the ones
+        :class:`~hlgauss_torch.sb3.OutOfSupportWarning` counts), ``target_range`` (the finite
+        targets' ``(min, max)`` before clipping), ``return_bounds`` (the return bounds of the
+        rewards seen) and ``suggested_support`` (a round ``(v_min, v_max)`` covering both).
+        ``None`` for a loss that does not clip its targets (DQN's ``"mse"`` and ``"huber"``).
+
+        Examples:
+            >>> from hlgauss_torch.sb3 import HLGaussDQN
+            >>> model = HLGaussDQN("MlpPolicy", "CartPole-v1", learning_starts=64,
+            ...                    train_freq=16, seed=0).learn(256)
+            >>> model.out_of_support.offending_calls >= 0
+            True
+            >>> HLGaussDQN("MlpPolicy", "CartPole-v1", loss="mse").out_of_support is None
+            True
+        """
+        return self._out_of_support if self._loss_fn is not None else None
+
+    def set_parameters(
+        self,
+        load_path_or_dict: Any,
+        exact_match: bool = True,
+        device: th.device | str = "auto",
+    ) -> None:
+        """SB3's ``set_parameters``, refusing networks saved on another support.
+
+        Raises:
+            RuntimeError: If a categorical head's saved support differs from the one this
+                model's loss, ``v_min``, ``v_max`` and ``num_bins`` give (the error PyTorch
+                raises for a state dict that does not fit, which SB3's ``load`` passes on).
+        """
+        if isinstance(load_path_or_dict, dict):
+            params = load_path_or_dict
+        else:
+            _, params, _ = load_from_zip_file(load_path_or_dict, device=device)
+        self._check_saved_support(params.get("policy", {}))
+        super().set_parameters(params, exact_match, device)  # type: ignore[misc]
+
+    def _check_saved_support(self, state_dict: dict[str, th.Tensor]) -> None:
+        """Raises unless every head's support buffers in ``state_dict`` are this model's."""
+        for prefix, head in self.policy.named_modules():
+            if not isinstance(head, CategoricalHead):
+                continue
+            for name, buffer in head.named_buffers(recurse=False):
+                saved = state_dict.get(f"{prefix}.{name}")
+                if saved is None or (
+                    saved.shape == buffer.shape and th.equal(saved.to(buffer.device), buffer)
+                ):
+                    continue
+                raise RuntimeError(
+                    f"{type(self).__name__}: the saved network {prefix!r} was trained on "
+                    f"another support ({saved.numel()} {name} from {float(saved[0]):g} to "
+                    f"{float(saved[-1]):g}) than loss={self.loss!r} with v_min={self.v_min:g}, "
+                    f"v_max={self.v_max:g}, num_bins={self.num_bins} gives ({buffer.numel()} "
+                    f"from {float(buffer[0]):g} to {float(buffer[-1]):g}); load it with the "
+                    "loss and support it was saved with (leave 'loss', 'v_min', 'v_max' and "
+                    "'num_bins' out of custom_objects)"
+                )
+
+    def _excluded_save_params(self) -> list[str]:
+        # rebuilt from the saved hyper-parameters by _setup_model()
+        return [*super()._excluded_save_params(), "_loss_fn", "_out_of_support"]  # type: ignore[misc]

@@ -4,42 +4,32 @@ from __future__ import annotations
 
 from typing import Any, ClassVar, TypeVar, cast
 
+import numpy as np
 import torch as th
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.dqn import DQN
 from torch import nn
-from torch.nn import functional as torch_f
+from torch.nn import functional as F
 
-from ... import _deprecation
-from ... import functional as F
-from ..._validation import check_choice
-from ...losses import C51Loss, HLGaussLoss, TwoHotLoss
+from ... import functional as hf
+from ...losses import C51Loss
 from ..common.minatar import maybe_register_minatar
-from ..common.optim import clip_grad_norm, with_fused_adam
-from ..common.out_of_support import (
-    OutOfSupportMonitor,
-    ReportsOutOfSupport,
-    target_range_stats,
-)
+from ..common.out_of_support import target_range_stats
 from ..common.support import (
+    CATEGORICAL_LOSSES,
     DEFAULT_SIGMA_RATIO,
-    check_algorithm_args,
-    check_centers,
-    check_policy,
+    LOSSES,
+    CategoricalAlgorithm,
+    DQNLoss,
+    resolve_support,
 )
 from .policies import (
-    LOSSES,
-    SCALAR_LOSSES,
     CategoricalCnnPolicy,
     CategoricalDQNPolicy,
     CategoricalMultiInputPolicy,
     CategoricalQNetwork,
-    DQNLoss,
-    ScalarQNetwork,
-    loss_for_head_type,
-    q_network_class,
 )
 
 __all__ = ["LOSSES", "DQNLoss", "HLGaussDQN"]
@@ -49,33 +39,17 @@ _ENTROPY_CHUNK = 64
 
 SelfHLGaussDQN = TypeVar("SelfHLGaussDQN", bound="HLGaussDQN")
 
-_SCALAR_LOSS_FNS = {"mse": torch_f.mse_loss, "huber": torch_f.smooth_l1_loss}
 
-
-def _check_head_type(policy_kwargs: dict[str, Any], loss: str) -> None:
-    """Drops the deprecated ``policy_kwargs["head_type"]``, refusing one that does not fit."""
-    head_type = policy_kwargs.pop("head_type", None)
-    if head_type is None:
-        return
-    if loss_for_head_type(loss, head_type) != loss:
-        raise ValueError(
-            f"policy_kwargs['head_type']={head_type!r} does not fit loss={loss!r}; leave "
-            "head_type out: the policy builds the network the loss trains"
-        )
-    _deprecation.warn(
-        "policy_kwargs['head_type']", "loss alone (the policy builds its network)", stacklevel=4
-    )
-
-
-class HLGaussDQN(ReportsOutOfSupport, DQN):
+class HLGaussDQN(CategoricalAlgorithm, DQN):
     """DQN whose Q-network is trained with a cross-entropy loss (Farebrother et al. 2024).
 
     A subclass of SB3's ``DQN`` (``isinstance(model, DQN)`` holds) that accepts every ``DQN``
     argument in the same place and overrides only the policy and :meth:`train`. The
-    Q-network (:class:`~hlgauss_torch.sb3.CategoricalQNetwork`) outputs ``K``
-    logits per action; its ``forward`` returns the expected Q-values, so ``predict``,
-    epsilon-greedy exploration, ``evaluate_policy``, target-network updates, n-step replay,
-    vectorised environments and callbacks are SB3's own.
+    Q-network (:class:`~hlgauss_torch.sb3.CategoricalQNetwork`) ends in a
+    :class:`~hlgauss_torch.CategoricalHead` with ``K`` logits per action; its ``forward``
+    returns the expected Q-values, so ``predict``, epsilon-greedy exploration,
+    ``evaluate_policy``, target-network updates, n-step replay, vectorised environments and
+    callbacks are SB3's own.
 
     For each sampled transition the TD target ``y = r + gamma_n (1 - done) Q_target(s', a*)``
     uses SB3's replay data as SB3 defines it: ``dones`` excludes time-limit truncations and
@@ -91,16 +65,18 @@ class HLGaussDQN(ReportsOutOfSupport, DQN):
     * ``"c51"``: cross-entropy against C51's projection of ``r + gamma_n (1 - done) Z'``
       (paper §3.2, eq. 3.4; Bellemare et al. 2017), with ``Z'`` the target network's
       distribution for ``a*``.
-    * ``"mse_categorical"``: MSE between the categorical head's expected value and ``y`` (the
-      paper's §5.1.1 ablation: the same network, trained by regression).
-    * ``"mse"`` and ``"huber"``: SB3's scalar Q-network
-      (:class:`~hlgauss_torch.sb3.ScalarQNetwork`) and DQN maths; the support arguments
-      are unused except for the ``train/target_out_of_support`` diagnostic. With the same
-      seed and optimizer, ``loss="huber"`` trains to exactly the parameters SB3's ``DQN``
-      does (gradient clipping included: :func:`~hlgauss_torch.sb3.clip_grad_norm` is
-      PyTorch's ``clip_grad_norm_`` bit for bit).
+    * ``"huber"``: the switch's off position, SB3's ``DQN`` itself: SB3's ``QNetwork`` trained
+      by SB3's ``DQN.train``.
+    * ``"mse"``: the paper's regression baseline, SB3's ``DQN`` with the squared error in
+      place of the Huber loss.
 
-    All six run through the same :meth:`train`, so comparisons are like for like.
+    The scalar losses ignore the support arguments, warn about nothing and log what SB3's
+    ``DQN`` logs; they take no ``double_q``.
+
+    The algorithm builds its loss from ``loss``, ``v_min``, ``v_max``, ``num_bins``,
+    ``sigma`` and ``sigma_ratio`` (validated there) and gives the loss's centres to the
+    policy. ``load`` refuses a model whose networks were saved on another support (e.g. a
+    ``"c51"`` model loaded with ``custom_objects={"loss": "hl_gauss"}``).
 
     Returns outside ``[v_min, v_max]``: targets are clipped into the support (HL-Gauss puts the
     Gaussian's outside mass on the end bin, Two-Hot and C51 put it on the end atom), so the
@@ -108,28 +84,20 @@ class HLGaussDQN(ReportsOutOfSupport, DQN):
     ``train/target_out_of_support``, and a :meth:`train` call where it exceeds 1 % warns
     (:class:`~hlgauss_torch.sb3.OutOfSupportWarning`, on the model's 1st, 10th, 100th, ... such
     call) with the targets' range and a suggested support; ``model.out_of_support`` holds the
-    record (:class:`~hlgauss_torch.sb3.common.ReportsOutOfSupport`). Choose the range from the
+    record (:class:`~hlgauss_torch.sb3.common.OutOfSupportMonitor`). Choose the range from the
     reward bounds with :func:`hlgauss_torch.support.return_range` (e.g. ``(0, 100)`` for
     CartPole at ``gamma=0.99``). HL-Gauss reads values within about ``sigma`` of the ends out
-    with a bias towards the inside; widening the range with
-    :func:`hlgauss_torch.support.padded_range` removes it and is optional (its effect on a
-    single-file CartPole DQN and on MinAtar was within the noise; the rl-zoo3 CartPole recipe
-    won without it).
+    with a bias towards the inside; :func:`hlgauss_torch.support.padded_range` widens the
+    range to remove it (see ``benchmarks/README.md`` for its measured effect).
 
-    Logged under ``train/`` (one device sync per :meth:`train` call, none per gradient step):
-    ``loss``, ``n_updates``, ``target_out_of_support`` (fraction of TD targets outside
-    ``[v_min, v_max]``), ``target_min`` and ``target_max`` (their range) and, for the
-    categorical losses, ``q_entropy`` (mean entropy in nats of the predicted distribution for
-    the taken action).
+    Logged under ``train/`` by the categorical losses (one device sync per :meth:`train`
+    call, none per gradient step): ``loss``, ``n_updates``, ``target_out_of_support``
+    (fraction of TD targets outside ``[v_min, v_max]``), ``target_min`` and ``target_max``
+    (the finite targets' range) and ``q_entropy`` (mean entropy in nats of the predicted
+    distribution for the taken action).
 
-    Optimizer: SB3's default, Adam, in PyTorch's fused implementation
-    (``policy_kwargs["optimizer_kwargs"]["fused"] = True``, added by
-    :func:`~hlgauss_torch.sb3.with_fused_adam` where the PyTorch build supports it and
-    the user chose no implementation), as for ``HLGaussPPO`` and ``HLGaussSAC``. It is the
-    same update as SB3's for-loop Adam up to float rounding and faster for small networks on
-    CPU, which matters more here because the categorical head has ``K`` times the last
-    layer's parameters (see the SB3 guide for measurements). Pass
-    ``policy_kwargs=dict(optimizer_kwargs=dict(fused=False))`` for SB3's exact default.
+    The optimizer is SB3's (Adam) unless ``policy_kwargs`` chooses another, and gradients are
+    clipped by PyTorch's ``clip_grad_norm_``, as in SB3.
 
     Every other argument (``learning_rate``, ``buffer_size``, ``learning_starts``,
     ``batch_size``, ``tau``, ``gamma``, ``train_freq``, ``gradient_steps``,
@@ -141,11 +109,11 @@ class HLGaussDQN(ReportsOutOfSupport, DQN):
 
     Args:
         policy: ``"MlpPolicy"``, ``"CnnPolicy"`` (``NatureCNN``, with SB3's checks, for images
-            of at least 36x36, :class:`~hlgauss_torch.sb3.MinAtarCNN` for smaller
-            ones such as MinAtar), ``"MultiInputPolicy"`` or a policy class.
+            of at least 36x36, :class:`~hlgauss_torch.sb3.MinAtarCNN` for smaller ones such as
+            MinAtar), ``"MultiInputPolicy"`` or a :class:`~hlgauss_torch.sb3.CategoricalDQNPolicy`
+            class.
         env: Environment or its id; ids ``"MinAtar/..."`` are registered on the fly.
-        loss: One of ``"hl_gauss"`` (default), ``"two_hot"``, ``"c51"``, ``"mse"``,
-            ``"huber"``, ``"mse_categorical"``.
+        loss: One of ``"hl_gauss"`` (default), ``"two_hot"``, ``"c51"``, ``"mse"``, ``"huber"``.
         v_min: Lower end of the support in return units (default -10, the paper's Atari
             setup). May be given here or in ``policy_kwargs``, not differently in both.
         v_max: Upper end of the support (default 10). Same rules.
@@ -155,12 +123,14 @@ class HLGaussDQN(ReportsOutOfSupport, DQN):
         sigma_ratio: ``sigma / bin_width`` (default 0.75, the paper's Table 4: mass on about
             6 bins). Only used by ``"hl_gauss"``.
         double_q: Select ``a*`` with the online network and evaluate it with the target network
-            (van Hasselt et al. 2016). Default ``False`` (SB3's DQN).
+            (van Hasselt et al. 2016). Default ``False`` (SB3's DQN); categorical losses only.
 
     Raises:
-        ValueError: At construction, for an unknown ``loss`` (naming the valid choices),
-            ``v_min >= v_max``, ``num_bins < 2``, a non-positive ``sigma``/``sigma_ratio`` or a
-            support given differently in ``policy_kwargs`` and as an argument.
+        ValueError: For an unknown ``loss`` (naming the valid choices), ``v_min >= v_max``,
+            ``num_bins < 2``, a non-positive ``sigma``/``sigma_ratio``, a support given
+            differently in ``policy_kwargs`` and as an argument, or ``double_q`` with a scalar
+            loss.
+        TypeError: For a policy class that is not a ``CategoricalDQNPolicy``.
 
     References:
         Farebrother et al. 2024, "Stop Regressing: Training Value Functions via Classification
@@ -178,9 +148,10 @@ class HLGaussDQN(ReportsOutOfSupport, DQN):
         "CnnPolicy": CategoricalCnnPolicy,
         "MultiInputPolicy": CategoricalMultiInputPolicy,
     }
-    q_net: CategoricalQNetwork | ScalarQNetwork
-    q_net_target: CategoricalQNetwork | ScalarQNetwork
+    q_net: CategoricalQNetwork
+    q_net_target: CategoricalQNetwork
     policy: CategoricalDQNPolicy
+    _targets_name = "TD targets"
 
     def __init__(
         self,
@@ -219,16 +190,13 @@ class HLGaussDQN(ReportsOutOfSupport, DQN):
         sigma_ratio: float = DEFAULT_SIGMA_RATIO,
         double_q: bool = False,
     ) -> None:
-        check_choice("loss", loss, LOSSES)
-        kwargs, v_min_, v_max_, num_bins_ = check_algorithm_args(
-            type(self), policy, policy_kwargs, v_min, v_max, num_bins, sigma, sigma_ratio
-        )
-        if kwargs.get("loss", loss) != loss:
+        kwargs, v_min_, v_max_, num_bins_ = resolve_support(policy_kwargs, v_min, v_max, num_bins)
+        if double_q and loss in LOSSES and loss not in CATEGORICAL_LOSSES:
             raise ValueError(
-                f"loss is given twice with different values: loss={loss!r} and "
-                f"policy_kwargs['loss']={kwargs['loss']!r}; pass it once"
+                f"double_q=True needs a categorical loss, got loss={loss!r}, which trains as "
+                "SB3's DQN does: leave double_q out, or choose one of "
+                f"{', '.join(map(repr, CATEGORICAL_LOSSES))}"
             )
-        _check_head_type(kwargs, loss)
         maybe_register_minatar(env)
         super().__init__(
             policy,
@@ -262,55 +230,24 @@ class HLGaussDQN(ReportsOutOfSupport, DQN):
         self.v_min = v_min_
         self.v_max = v_max_
         self.num_bins = num_bins_
-        self.sigma = None if sigma is None else float(sigma)
-        self.sigma_ratio = float(sigma_ratio)
+        self.sigma = sigma
+        self.sigma_ratio = sigma_ratio
         self.double_q = bool(double_q)
         if _init_setup_model:
             self._setup_model()
 
-    def _setup_model(self) -> None:
-        # The policy builds the network the loss trains. ``head_type`` is what models saved
-        # before the loss was passed to the policy carry instead; the loss decides.
-        kwargs = {k: v for k, v in self.policy_kwargs.items() if k != "head_type"}
-        self.policy_kwargs = with_fused_adam({**kwargs, "loss": self.loss}, self.device)
-        super()._setup_model()
-        check_policy(type(self).__name__, self.policy, CategoricalDQNPolicy)
-        check_policy(type(self).__name__, self.q_net, q_network_class(self.loss))
-        # Inside training the TD targets come from the network, so the losses' NaN check
-        # (validate_args=True) would only add a device sync (``bool(isnan(target).any())``)
-        # to every gradient step; validate_args=False skips it. A NaN target then gives a
-        # NaN loss, which SB3's logging shows in ``train/loss``.
-        self._loss_fn: nn.Module | None
-        if self.loss == "hl_gauss":
-            self._loss_fn = HLGaussLoss(
-                self.v_min,
-                self.v_max,
-                self.num_bins,
-                sigma=self.sigma,
-                sigma_ratio=self.sigma_ratio,
-                validate_args=False,
-            )
-        elif self.loss == "two_hot":
-            self._loss_fn = TwoHotLoss(self.v_min, self.v_max, self.num_bins, validate_args=False)
-        elif self.loss == "c51":
-            self._loss_fn = C51Loss(self.v_min, self.v_max, self.num_bins)
-        else:
-            self._loss_fn = None
-        self._out_of_support = OutOfSupportMonitor(
-            type(self).__name__, "TD targets", self.v_min, self.v_max
-        )
-        if self._loss_fn is not None:
-            self._loss_fn = self._loss_fn.to(self.device)
-            q_net = cast(CategoricalQNetwork, self.q_net)
-            check_centers(type(self).__name__, q_net.centers, self._loss_fn.centers)
-
     def train(self, gradient_steps: int, batch_size: int = 100) -> None:
         """Runs ``gradient_steps`` updates on minibatches of ``batch_size`` replay samples.
 
-        Follows stable-baselines3 2.9.2's ``DQN.train``: the same sampling, n-step discounts,
-        gradient clipping and logging, with :meth:`_loss` in place of its TD loss and the
-        statistics synced once per call.
+        ``"huber"`` runs SB3's own ``DQN.train`` and ``"mse"`` :meth:`_train_mse`. For the
+        categorical losses: Follows stable-baselines3 2.9.2's ``DQN.train``, the same
+        sampling, n-step discounts, gradient clipping and logging, with :meth:`_loss` in
+        place of its TD loss and the statistics synced once per call.
         """
+        if self._loss_fn is None:
+            if self.loss == "huber":
+                return super().train(gradient_steps, batch_size)
+            return self._train_mse(gradient_steps, batch_size)
         self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
         # The diagnostics' inputs are kept (detached) and reduced in batches of steps, in a few
@@ -321,7 +258,6 @@ class HLGaussDQN(ReportsOutOfSupport, DQN):
         step_discounts: list[th.Tensor] = []
         predictions: list[th.Tensor] = []
         entropy_sums: list[th.Tensor] = []
-        params = list(self.policy.parameters())
         for _ in range(gradient_steps):
             replay_data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
             # For n-step replay, discounts are gamma ** n (fewer steps at episode ends).
@@ -336,25 +272,24 @@ class HLGaussDQN(ReportsOutOfSupport, DQN):
             )
             self.policy.optimizer.zero_grad()
             loss.backward()
-            clip_grad_norm(params, self.max_grad_norm)  # torch's clip_grad_norm_, bit for bit
+            th.nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
             self.policy.optimizer.step()
             losses.append(loss.detach())
             targets.append(target_q)
             rewards.append(replay_data.rewards)
             if isinstance(discounts, th.Tensor):
                 step_discounts.append(discounts)
-            if current_logits is not None:
-                predictions.append(current_logits)
-                if len(predictions) == _ENTROPY_CHUNK:  # bounds the logits kept
-                    entropy_sums.append(F.categorical_entropy(th.cat(predictions)).sum())
-                    predictions = []
+            predictions.append(current_logits)
+            if len(predictions) == _ENTROPY_CHUNK:  # bounds the logits kept
+                entropy_sums.append(hf.categorical_entropy(th.cat(predictions)).sum())
+                predictions = []
         if predictions:
-            entropy_sums.append(F.categorical_entropy(th.cat(predictions)).sum())
+            entropy_sums.append(hf.categorical_entropy(th.cat(predictions)).sum())
 
         self._n_updates += gradient_steps
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         if not losses:
-            return
+            return None
         all_discounts = th.cat(step_discounts) if step_discounts else self.gamma
         mean_loss, q_entropy, *target_stats = self._diagnostics(
             losses, targets, entropy_sums, th.cat(rewards), all_discounts
@@ -363,10 +298,59 @@ class HLGaussDQN(ReportsOutOfSupport, DQN):
         self.logger.record("train/target_out_of_support", target_stats[0])
         self.logger.record("train/target_min", target_stats[1])
         self.logger.record("train/target_max", target_stats[2])
-        if self._clips_targets():
-            self.logger.record("train/q_entropy", q_entropy)
-            # the scalar losses do not clip their targets: nothing to warn about
-            self._out_of_support.update(target_stats, self.num_timesteps, self.logger)
+        self.logger.record("train/q_entropy", q_entropy)
+        self._out_of_support.update(target_stats, self.num_timesteps, self.logger)
+        return None
+
+    def _train_mse(self, gradient_steps: int, batch_size: int = 100) -> None:
+        """SB3's ``DQN.train`` with the squared error in place of the Huber loss.
+
+        Follows stable-baselines3 2.9.2's ``DQN.train``; only the loss line differs.
+        """
+        # Switch to train mode (this affects batch norm / dropout)
+        self.policy.set_training_mode(True)
+        # Update learning rate according to schedule
+        self._update_learning_rate(self.policy.optimizer)
+
+        losses = []
+        for _ in range(gradient_steps):
+            # Sample replay buffer
+            replay_data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
+            # For n-step replay, discount factor is gamma**n_steps (when no early termination)
+            discounts = replay_data.discounts if replay_data.discounts is not None else self.gamma
+
+            with th.no_grad():
+                # Compute the next Q-values using the target network
+                next_q_values = self.q_net_target(replay_data.next_observations)
+                # Follow greedy policy: use the one with the highest value
+                next_q_values, _ = next_q_values.max(dim=1)
+                # Avoid potential broadcast issue
+                next_q_values = next_q_values.reshape(-1, 1)
+                # 1-step TD target
+                target_q_values = replay_data.rewards + (1 - replay_data.dones) * discounts * next_q_values  # noqa: E501  # fmt: skip
+
+            # Get current Q-values estimates
+            current_q_values = self.q_net(replay_data.observations)
+
+            # Retrieve the q-values for the actions from the replay buffer
+            current_q_values = th.gather(current_q_values, dim=1, index=replay_data.actions.long())
+
+            # Compute the squared error (the paper's regression baseline)
+            loss = F.mse_loss(current_q_values, target_q_values)
+            losses.append(loss.item())
+
+            # Optimize the policy
+            self.policy.optimizer.zero_grad()
+            loss.backward()
+            # Clip gradient norm
+            th.nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
+            self.policy.optimizer.step()
+
+        # Increase update counter
+        self._n_updates += gradient_steps
+
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        self.logger.record("train/loss", np.mean(losses))
 
     def _diagnostics(
         self,
@@ -378,25 +362,20 @@ class HLGaussDQN(ReportsOutOfSupport, DQN):
     ) -> list[float]:
         """Mean loss and entropy over a :meth:`train` call, then its target statistics.
 
-        The entropy (nats) is that of the predicted distributions (0 for scalar heads). The
-        target statistics are :func:`~hlgauss_torch.sb3.common.target_range_stats`'s: the
-        fraction of TD targets outside ``[v_min, v_max]``, their range and the rewards'
-        return bounds.
+        The entropy (nats) is that of the predicted distributions. The target statistics are
+        :func:`~hlgauss_torch.sb3.common.target_range_stats`'s: the fraction of TD targets
+        outside ``[v_min, v_max]``, their finite range and the rewards' return bounds.
 
         Args:
             losses: One 0-d loss per gradient step.
             targets: One ``(B, 1)`` TD target per step.
             entropy_sums: Sums over the taken actions' predicted distributions of their
-                entropy, one per batch of steps; empty for a scalar head.
+                entropy, one per batch of steps.
             rewards: The steps' ``(B, 1)`` rewards, concatenated.
             discounts: Their discounts, concatenated, or ``gamma``.
         """
         target_q = th.cat(targets)
-        entropy = (
-            th.stack(entropy_sums).sum() / target_q.shape[0]
-            if entropy_sums
-            else target_q.new_zeros(())
-        )
+        entropy = th.stack(entropy_sums).sum() / target_q.shape[0]
         stats = target_range_stats(target_q, rewards, discounts, self.v_min, self.v_max)
         means = th.stack((th.stack(losses).float().mean(), entropy.float()))
         return th.cat((means, stats)).tolist()  # the one sync
@@ -409,8 +388,8 @@ class HLGaussDQN(ReportsOutOfSupport, DQN):
         rewards: th.Tensor,
         dones: th.Tensor,
         discounts: th.Tensor | float,
-    ) -> tuple[th.Tensor, th.Tensor, th.Tensor | None]:
-        """Loss of one minibatch and the inputs of its diagnostics.
+    ) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+        """Loss of one minibatch and the inputs of its diagnostics (categorical losses).
 
         Args:
             observations: Batch of ``B`` observations (tensor or dict of tensors).
@@ -421,50 +400,39 @@ class HLGaussDQN(ReportsOutOfSupport, DQN):
             discounts: ``(B, 1)`` per-sample discounts or the float ``gamma``.
 
         Returns:
-            ``(loss, TD targets (B, 1), detached logits (B, K) of the taken actions)``; the
-            logits are ``None`` for the scalar losses. No host sync.
+            ``(loss, TD targets (B, 1), detached logits (B, K) of the taken actions)``. No
+            host sync.
         """
+        loss_fn = cast(nn.Module, self._loss_fn)
         with th.no_grad():
             if self.loss == "c51":  # the greedy action's distribution is the target's
-                q_net_target = cast(CategoricalQNetwork, self.q_net_target)
-                next_logits = q_net_target.forward_logits(next_observations)  # (B, A, K)
-                next_probs = q_net_target.probs_from_logits(next_logits)
-                next_q = next_probs @ q_net_target.centers  # (B, A)
-            else:  # on CPU, one pass without (B, A, K) probabilities for a categorical head
+                target_head = self.q_net_target.head
+                next_logits = self.q_net_target.forward_logits(next_observations)  # (B, A, K)
+                next_probs = target_head.probs_from_logits(next_logits)
+                next_q = target_head.value_from_logits(next_logits)  # (B, A)
+            else:
                 next_q = self.q_net_target(next_observations)
             if self.double_q:
                 next_actions = self.q_net(next_observations).argmax(dim=1, keepdim=True)
                 next_value = next_q.gather(1, next_actions)  # (B, 1)
             else:
                 next_value, next_actions = next_q.max(dim=1, keepdim=True)
-            not_done = 1.0 - dones
-            target_q = rewards + not_done * discounts * next_value  # (B, 1)
+            target_q = rewards + (1.0 - dones) * discounts * next_value  # (B, 1)
             if self.loss == "c51":
-                k = self.num_bins
+                k = next_probs.shape[-1]
                 greedy = next_probs.gather(1, next_actions.unsqueeze(-1).expand(-1, 1, k))
-                target_probs = self._loss_fn.project(  # type: ignore[union-attr,operator]
+                target_probs = cast(C51Loss, loss_fn).project(
                     greedy.squeeze(1), rewards, discounts, dones
                 )
 
-        if self.loss in SCALAR_LOSSES:
-            current_q = self.q_net(observations).gather(1, actions.long())
-            return _SCALAR_LOSS_FNS[self.loss](current_q, target_q), target_q, None
-
-        q_net = cast(CategoricalQNetwork, self.q_net)  # the network of every other loss
-        logits = q_net.forward_logits(observations)  # (B, A, K)
+        logits = self.q_net.forward_logits(observations)  # (B, A, K)
         b, a, k = logits.shape
         # the taken actions' rows of the (B * A, K) logits: a row copy whose backward adds
-        # rows, where gather over (B, A, K) indexes element by element (about 40 us a step)
+        # rows, where gather over (B, A, K) indexes element by element
         rows = th.arange(0, b * a, a, device=logits.device) + actions.long().view(-1)
         current_logits = logits.reshape(b * a, k).index_select(0, rows)  # (B, K)
-        if self.loss == "c51":
-            loss = self._loss_fn(current_logits, target_probs)  # type: ignore[misc]
-        elif self.loss == "mse_categorical":
-            current_q = q_net.value_from_logits(current_logits)  # (B,)
-            loss = torch_f.mse_loss(current_q, target_q.squeeze(-1))
-        else:
-            loss = self._loss_fn(current_logits, target_q)  # type: ignore[misc]
-        return loss, target_q, current_logits.detach()
+        target = target_probs if self.loss == "c51" else target_q
+        return loss_fn(current_logits, target), target_q, current_logits.detach()
 
     def learn(
         self: SelfHLGaussDQN,
@@ -487,11 +455,3 @@ class HLGaussDQN(ReportsOutOfSupport, DQN):
             reset_num_timesteps=reset_num_timesteps,
             progress_bar=progress_bar,
         )
-
-    def _clips_targets(self) -> bool:
-        # the scalar losses regress on the raw TD targets: nothing is clipped
-        return self.loss not in SCALAR_LOSSES
-
-    def _excluded_save_params(self) -> list[str]:
-        # The loss module is rebuilt from the saved hyper-parameters in _setup_model().
-        return [*super()._excluded_save_params(), "_loss_fn", "_out_of_support"]

@@ -4,7 +4,6 @@ from .policies import (
     CategoricalActorCriticCnnPolicy,
     CategoricalActorCriticPolicy,
     CategoricalMultiInputActorCriticPolicy,
-    CategoricalValueHead,
 )
 from .ppo import HLGaussPPO
 
@@ -12,6 +11,5 @@ __all__ = [
     "CategoricalActorCriticCnnPolicy",
     "CategoricalActorCriticPolicy",
     "CategoricalMultiInputActorCriticPolicy",
-    "CategoricalValueHead",
     "HLGaussPPO",
 ]

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any, ClassVar, TypeVar
+from typing import Any, ClassVar, TypeVar, cast
 
 import numpy as np
 import torch as th
@@ -16,13 +16,11 @@ from stable_baselines3.ppo import PPO
 from ... import functional as F
 from ...losses import HLGaussLoss
 from ..common.minatar import maybe_register_minatar
-from ..common.optim import clip_grad_norm, with_fused_adam
-from ..common.out_of_support import OutOfSupportMonitor, ReportsOutOfSupport
 from ..common.support import (
     DEFAULT_SIGMA_RATIO,
-    check_algorithm_args,
-    check_centers,
-    check_policy,
+    CategoricalAlgorithm,
+    make_loss,
+    resolve_support,
 )
 from .policies import (
     CategoricalActorCriticCnnPolicy,
@@ -35,7 +33,7 @@ __all__ = ["HLGaussPPO"]
 SelfHLGaussPPO = TypeVar("SelfHLGaussPPO", bound="HLGaussPPO")
 
 
-class HLGaussPPO(ReportsOutOfSupport, PPO):
+class HLGaussPPO(CategoricalAlgorithm, PPO):
     """PPO whose critic is trained by classification: HL-Gauss cross-entropy vs the returns.
 
     A subclass of SB3's ``PPO`` that accepts every ``PPO`` argument in the same place. The
@@ -49,7 +47,7 @@ class HLGaussPPO(ReportsOutOfSupport, PPO):
     ``train/target_out_of_support``, and a :meth:`train` call where it exceeds 1 % warns
     (:class:`~hlgauss_torch.sb3.OutOfSupportWarning`, on the model's 1st, 10th, 100th, ... such
     call) with the returns' range and a suggested support; ``model.out_of_support`` holds the
-    record (:class:`~hlgauss_torch.sb3.common.ReportsOutOfSupport`). Pick the range with
+    record (:class:`~hlgauss_torch.sb3.common.OutOfSupportMonitor`). Pick the range with
     :func:`hlgauss_torch.support.return_range` (or normalise rewards with ``VecNormalize``).
 
     ``clip_range_vf`` has the meaning it has in SB3: SB3 computes the MSE on
@@ -67,12 +65,8 @@ class HLGaussPPO(ReportsOutOfSupport, PPO):
     distribution, nats). Statistics stay on the device until the end of :meth:`train`
     (one sync per call; one per minibatch only with ``target_kl``, which needs it).
 
-    Optimizer: SB3's default, Adam with ``eps=1e-5``, in PyTorch's fused implementation
-    (added by :func:`~hlgauss_torch.sb3.with_fused_adam` where the PyTorch build supports it
-    and the user chose no implementation), as for ``HLGaussDQN`` and ``HLGaussSAC``: the same
-    update as SB3's for-loop Adam up to float rounding. Pass
-    ``policy_kwargs=dict(optimizer_kwargs=dict(eps=1e-5, fused=False))`` for SB3's exact
-    default (SB3 sets ``eps=1e-5`` only when given no ``optimizer_kwargs``).
+    The optimizer is SB3's (Adam with ``eps=1e-5``) unless ``policy_kwargs`` chooses another,
+    and gradients are clipped by PyTorch's ``clip_grad_norm_``, as in SB3.
 
     Every other argument (``learning_rate``, ``n_steps``, ``batch_size``, ``n_epochs``,
     ``gamma``, ``gae_lambda``, ``clip_range``, ``clip_range_vf``, ``normalize_advantage``,
@@ -105,7 +99,7 @@ class HLGaussPPO(ReportsOutOfSupport, PPO):
     Examples:
         >>> from hlgauss_torch.sb3 import HLGaussPPO
         >>> model = HLGaussPPO("MlpPolicy", "CartPole-v1", v_min=0.0, v_max=100.0, n_steps=64)
-        >>> model.policy.value_net.centers.shape
+        >>> model.policy.value_net.centers.shape  # a CategoricalHead on the loss's centres
         torch.Size([51])
     """
 
@@ -115,6 +109,8 @@ class HLGaussPPO(ReportsOutOfSupport, PPO):
         "MultiInputPolicy": CategoricalMultiInputActorCriticPolicy,
     }
     policy: CategoricalActorCriticPolicy
+    loss = "hl_gauss"
+    _targets_name = "returns"
 
     def __init__(
         self,
@@ -151,9 +147,7 @@ class HLGaussPPO(ReportsOutOfSupport, PPO):
         sigma: float | None = None,
         sigma_ratio: float = DEFAULT_SIGMA_RATIO,
     ) -> None:
-        kwargs, v_min_, v_max_, num_bins_ = check_algorithm_args(
-            type(self), policy, policy_kwargs, v_min, v_max, num_bins, sigma, sigma_ratio
-        )
+        kwargs, v_min_, v_max_, num_bins_ = resolve_support(policy_kwargs, v_min, v_max, num_bins)
         if isinstance(clip_range_vf, (int, float)) and not clip_range_vf > 0:
             raise ValueError(
                 f"clip_range_vf must be > 0 (return units) or None to disable it, "
@@ -191,34 +185,23 @@ class HLGaussPPO(ReportsOutOfSupport, PPO):
         self.v_min = v_min_
         self.v_max = v_max_
         self.num_bins = num_bins_
-        self.sigma = None if sigma is None else float(sigma)
-        self.sigma_ratio = float(sigma_ratio)
+        self.sigma = sigma
+        self.sigma_ratio = sigma_ratio
         if _init_setup_model:
             self._setup_model()
 
-    def _setup_model(self) -> None:
-        # SB3's ActorCriticPolicy gives Adam eps=1e-5 when given no optimizer_kwargs: kept
-        self.policy_kwargs = with_fused_adam(
-            self.policy_kwargs, self.device, adam_defaults={"eps": 1e-5}
-        )
-        super()._setup_model()
-        check_policy(type(self).__name__, self.policy, CategoricalActorCriticPolicy)
-        # validate_args=False: the returns come from the rollout buffer and are finite, and
-        # the NaN check would cost a device sync per minibatch.
-        self._value_loss_fn = HLGaussLoss(
+    def _make_loss(self) -> HLGaussLoss:
+        """The HL-Gauss value loss, per sample (``clip_range_vf`` masks samples out of it)."""
+        loss = make_loss(
+            "hl_gauss",
             self.v_min,
             self.v_max,
             self.num_bins,
-            sigma=self.sigma,
-            sigma_ratio=self.sigma_ratio,
+            self.sigma,
+            self.sigma_ratio,
             reduction="none",
-            validate_args=False,
-        ).to(self.device)
-        self._out_of_support = OutOfSupportMonitor(
-            type(self).__name__, "returns", self.v_min, self.v_max
         )
-        centers = self.policy.value_net.centers
-        check_centers(type(self).__name__, centers, self._value_loss_fn.centers)
+        return cast(HLGaussLoss, loss)
 
     def train(self) -> None:
         """Updates policy and critic on the rollout buffer (``n_epochs`` passes).
@@ -263,14 +246,14 @@ class HLGaussPPO(ReportsOutOfSupport, PPO):
                 policy_loss = -th.min(policy_loss_1, policy_loss_2).mean()
 
                 returns = rollout_data.returns
-                value_ce = self._value_loss_fn(value_logits, returns)  # (B,)
+                value_ce = self._loss_fn(value_logits, returns)  # type: ignore[misc]  # (B,)
                 if clip_range_vf is None:
                     value_loss = value_ce.mean()
                     vf_clipped = th.zeros((), device=value_ce.device)
                 else:
                     # SB3's clipped value loss gives no gradient to samples whose value moved
                     # more than clip_range_vf from the rollout's: mask those out.
-                    values = self.policy.value_net.value_from_logits(value_logits).flatten()
+                    values = self.policy.value_net.value_from_logits(value_logits)  # (B,)
                     outside = (values - rollout_data.old_values).abs() > clip_range_vf
                     value_loss = th.where(outside, 0.0, value_ce).mean()
                     vf_clipped = outside.float().mean()
@@ -312,7 +295,7 @@ class HLGaussPPO(ReportsOutOfSupport, PPO):
 
                 self.policy.optimizer.zero_grad()
                 loss.backward()
-                clip_grad_norm(self.policy.parameters(), self.max_grad_norm)  # torch's, bit for bit
+                th.nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
                 self.policy.optimizer.step()
 
             self._n_updates += 1
@@ -356,18 +339,21 @@ class HLGaussPPO(ReportsOutOfSupport, PPO):
         bootstrapped ``gamma * V(s_T)`` to them.
         """
         buffer = self.rollout_buffer
-        returns = buffer.returns
+        returns = buffer.returns[np.isfinite(buffer.returns)]
         last_ended = np.asarray(self._last_episode_starts, dtype=buffer.episode_starts.dtype)
         ended = np.concatenate((buffer.episode_starts[1:], last_ended[None]))
-        rewards = buffer.rewards[ended == 0]
+        rewards = buffer.rewards[(ended == 0) & np.isfinite(buffer.rewards)]
         scale = 1.0 / (1.0 - self.gamma) if self.gamma < 1 else 1.0
-        bounds = (0.0, 0.0) if rewards.size == 0 else (rewards.min(), rewards.max())
-        return [
-            float(returns.min()),
-            float(returns.max()),
-            min(0.0, float(bounds[0]) * scale),
-            max(0.0, float(bounds[1]) * scale),
-        ]
+        inf = float("inf")  # (inf, -inf): nothing finite to record
+        t_range = (float(returns.min()), float(returns.max())) if returns.size else (inf, -inf)
+        if rewards.size:
+            b_range = (
+                min(0.0, float(rewards.min()) * scale),
+                max(0.0, float(rewards.max()) * scale),
+            )
+        else:
+            b_range = (0.0, 0.0) if np.isfinite(buffer.rewards).all() else (inf, -inf)
+        return [*t_range, *b_range]
 
     def learn(
         self: SelfHLGaussPPO,
@@ -390,7 +376,3 @@ class HLGaussPPO(ReportsOutOfSupport, PPO):
             reset_num_timesteps=reset_num_timesteps,
             progress_bar=progress_bar,
         )
-
-    def _excluded_save_params(self) -> list[str]:
-        # The loss module is rebuilt from the saved hyper-parameters in _setup_model().
-        return [*super()._excluded_save_params(), "_value_loss_fn", "_out_of_support"]

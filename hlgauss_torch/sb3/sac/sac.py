@@ -13,18 +13,12 @@ from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.sac import SAC
 
 from ... import functional as F
-from ...losses import HLGaussLoss
-from ..common.optim import with_fused_adam
-from ..common.out_of_support import (
-    OutOfSupportMonitor,
-    ReportsOutOfSupport,
-    target_range_stats,
-)
+from ..common.out_of_support import target_range_stats
 from ..common.support import (
     DEFAULT_SIGMA_RATIO,
-    check_algorithm_args,
-    check_centers,
+    CategoricalAlgorithm,
     check_policy,
+    resolve_support,
 )
 from .policies import (
     CategoricalContinuousCritic,
@@ -38,7 +32,7 @@ __all__ = ["HLGaussSAC"]
 SelfHLGaussSAC = TypeVar("SelfHLGaussSAC", bound="HLGaussSAC")
 
 
-class HLGaussSAC(ReportsOutOfSupport, SAC):
+class HLGaussSAC(CategoricalAlgorithm, SAC):
     """SAC whose critics are trained by classification (HL-Gauss cross-entropy).
 
     A subclass of SB3's ``SAC`` that accepts every ``SAC`` argument in the same place. Each
@@ -50,19 +44,14 @@ class HLGaussSAC(ReportsOutOfSupport, SAC):
     it (``train/target_out_of_support``); a :meth:`train` call where more than 1 % are warns
     (:class:`~hlgauss_torch.sb3.OutOfSupportWarning`, on the model's 1st, 10th, 100th, ... such
     call) with their range and a suggested support; ``model.out_of_support`` holds the record
-    (:class:`~hlgauss_torch.sb3.common.ReportsOutOfSupport`). The rewards' return bounds in the
+    (:class:`~hlgauss_torch.sb3.common.OutOfSupportMonitor`). The rewards' return bounds in the
     suggestion include the entropy bonus ``-gamma alpha log pi(a'|s')``.
 
     Logged as SB3's SAC (``critic_loss`` is now in nats) plus ``target_out_of_support``,
     ``target_min``, ``target_max`` (the targets' range) and ``q_entropy``, with one device
     sync per :meth:`train` call (SB3's SAC makes four per gradient step).
 
-    Optimizer: SB3's default, Adam, in PyTorch's fused implementation for the actor and the
-    critics (added by :func:`~hlgauss_torch.sb3.with_fused_adam` where the PyTorch build
-    supports it and the user chose no implementation), as for ``HLGaussDQN`` and
-    ``HLGaussPPO``: the same update as SB3's for-loop Adam up to float rounding. Pass
-    ``policy_kwargs=dict(optimizer_kwargs=dict(fused=False))`` for SB3's exact default. The
-    entropy coefficient's optimizer (one scalar) is SB3's.
+    The optimizers are SB3's (Adam) unless ``policy_kwargs`` chooses others.
 
     Args:
         policy: ``"MlpPolicy"``, ``"CnnPolicy"``, ``"MultiInputPolicy"`` or a policy class.
@@ -106,6 +95,8 @@ class HLGaussSAC(ReportsOutOfSupport, SAC):
     policy: CategoricalSACPolicy
     critic: CategoricalContinuousCritic
     critic_target: CategoricalContinuousCritic
+    loss = "hl_gauss"
+    _targets_name = "soft TD targets"
 
     def __init__(
         self,
@@ -144,9 +135,7 @@ class HLGaussSAC(ReportsOutOfSupport, SAC):
         sigma: float | None = None,
         sigma_ratio: float = DEFAULT_SIGMA_RATIO,
     ) -> None:
-        kwargs, v_min_, v_max_, num_bins_ = check_algorithm_args(
-            type(self), policy, policy_kwargs, v_min, v_max, num_bins, sigma, sigma_ratio
-        )
+        kwargs, v_min_, v_max_, num_bins_ = resolve_support(policy_kwargs, v_min, v_max, num_bins)
         super().__init__(
             policy,
             env,
@@ -180,31 +169,14 @@ class HLGaussSAC(ReportsOutOfSupport, SAC):
         self.v_min = v_min_
         self.v_max = v_max_
         self.num_bins = num_bins_
-        self.sigma = None if sigma is None else float(sigma)
-        self.sigma_ratio = float(sigma_ratio)
+        self.sigma = sigma
+        self.sigma_ratio = sigma_ratio
         if _init_setup_model:
             self._setup_model()
 
     def _setup_model(self) -> None:
-        self.policy_kwargs = with_fused_adam(self.policy_kwargs, self.device)
         super()._setup_model()
-        check_policy(type(self).__name__, self.policy, CategoricalSACPolicy)
         check_policy(type(self).__name__, self.critic, CategoricalContinuousCritic)
-        # validate_args=False: the TD targets come from the networks and the NaN check would
-        # cost a device sync per gradient step.
-        self._loss_fn = HLGaussLoss(
-            self.v_min,
-            self.v_max,
-            self.num_bins,
-            sigma=self.sigma,
-            sigma_ratio=self.sigma_ratio,
-            validate_args=False,
-        ).to(self.device)
-        self._out_of_support = OutOfSupportMonitor(
-            type(self).__name__, "soft TD targets", self.v_min, self.v_max
-        )
-        for critic in (self.critic, self.critic_target):
-            check_centers(type(self).__name__, critic.centers, self._loss_fn.centers)
 
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
         """Runs ``gradient_steps`` critic, actor and temperature updates.
@@ -270,7 +242,7 @@ class HLGaussSAC(ReportsOutOfSupport, SAC):
                 replay_data.observations, replay_data.actions
             )
             critic_loss = th.stack(
-                [self._loss_fn(logits, target_q_values) for logits in current_logits]
+                [self._loss_fn(logits, target_q_values) for logits in current_logits]  # type: ignore[misc]
             ).sum()
             self.critic.optimizer.zero_grad()
             critic_loss.backward()
@@ -343,7 +315,3 @@ class HLGaussSAC(ReportsOutOfSupport, SAC):
             reset_num_timesteps=reset_num_timesteps,
             progress_bar=progress_bar,
         )
-
-    def _excluded_save_params(self) -> list[str]:
-        # The loss module is rebuilt from the saved hyper-parameters in _setup_model().
-        return [*super()._excluded_save_params(), "_loss_fn", "_out_of_support"]
