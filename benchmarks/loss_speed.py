@@ -952,7 +952,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:  # noqa: C901 - linea
                 label: window_size(sigma_for(s[-1]), (HI - LO) / s[-1], s[-1])
                 for label, s in shapes
             },
-            "dense_max_logits": HF.DENSE_MAX_LOGITS,
+            "dense_max_logits": hlgauss_torch._backend.THRESHOLDS["DENSE_MAX_LOGITS"],
             "native": native.info(),
             "notes": "ratio = median over rounds of t(candidate)/t(reference) in the same round; "
             "wall = perf_counter, cpu = thread_time of the main thread",

@@ -114,8 +114,8 @@ def run_one(job: tuple[str, int, bool]) -> tuple[str, dict[str, Any]]:
         if step % every:
             return
         # a scalar head (no loss object) outputs Q values, a categorical one logits
-        q = out if net_centers is None else F.expected_value(out, net_centers)
-        q_taken = taken if net_centers is None else F.expected_value(taken, net_centers)
+        q = out if net_centers is None else F.value_from_logits(out, net_centers)
+        q_taken = taken if net_centers is None else F.value_from_logits(taken, net_centers)
         top2 = q.topk(2, dim=1).values
         done = d > 0.5
         grads = [p.grad.norm() for p in net.parameters() if p.grad is not None]

@@ -9,7 +9,7 @@ needs only torch and numpy; the Stable-Baselines3 integration is :mod:`hlgauss_t
 from . import functional, support, transforms
 from .heads import CategoricalHead, init_categorical_bias_
 from .losses import C51Loss, CategoricalProjection, HLGaussLoss, TwoHotLoss
-from .support import padded_range, return_range, transformed_edges
+from .support import Support, padded_range, return_range, transformed_edges
 from .transforms import HTransform, SymlogTransform, h_inverse, h_transform, symexp, symlog
 
 __version__ = "0.1.0"
@@ -20,6 +20,7 @@ __all__ = [
     "CategoricalProjection",
     "HLGaussLoss",
     "HTransform",
+    "Support",
     "SymlogTransform",
     "TwoHotLoss",
     "__version__",

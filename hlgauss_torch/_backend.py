@@ -15,12 +15,14 @@ from collections.abc import Iterator
 
 import torch
 
-from . import native
 from ._autograd import forward_ad_active, functorch_active, plain_ops
-from .native import _threads, set_enabled
+from .native import _loader, _threads
+from .native._abi import MAX_ROW_WINDOW
 
-#: Every size at which a call changes implementation or thread count, by name: logits per
-#: call (rows x bins), except ``MAX_ROW_WINDOW`` (bins in an HL-Gauss row window).
+#: Every size at which a call changes implementation, by name, in logits per call (rows x
+#: bins). Setting one changes the choice of the next call (speed only, never results). The
+#: kernels' thread grains are in :mod:`hlgauss_torch.native._threads`, and the widest
+#: HL-Gauss window built inside a row (``MAX_ROW_WINDOW`` bins) is compiled into them.
 #:
 #: * ``DENSE_MAX_LOGITS``: up to this many logits the loss is dispatch-bound, so a dense target
 #:   and PyTorch's own ``log_softmax`` autograd take the fewest ops; above it a window of bins
@@ -29,15 +31,12 @@ from .native import _threads, set_enabled
 #:   window) runs in the native fused kernel from this many logits; below it PyTorch's
 #:   ``log_softmax`` autograd costs less.
 #: * ``NATIVE_ROW_MAX_LOGITS``: with the kernels, HL-Gauss builds each row's target inside the
-#:   row below this many logits (and windows up to ``MAX_ROW_WINDOW`` bins); from it, its
+#:   row below this many logits (for windows up to ``MAX_ROW_WINDOW`` bins); from it, its
 #:   window edges in a first pass and PyTorch's vectorised ``erf`` over all of them. Two-Hot
 #:   always builds its pair in the row.
-#: * ``NATIVE_EXPECTED_MIN_LOGITS``: :func:`~hlgauss_torch.functional.expected_value` without a
+#: * ``NATIVE_EXPECTED_MIN_LOGITS``: :func:`~hlgauss_torch.functional.value_from_logits` without a
 #:   gradient runs in the native kernel from this many logits (below it the call's fixed cost
 #:   is the whole time).
-#: * ``OPENMP_GRAIN_LOGITS``: on torch's OpenMP team a second thread joins from this many
-#:   logits (twice the per-thread grain); ``PTHREAD_MIN_LOGITS``: threads started per call
-#:   split the rows from this many.
 #:
 #: Measured with ``benchmarks/loss_speed.py``.
 THRESHOLDS: dict[str, int] = {
@@ -45,9 +44,6 @@ THRESHOLDS: dict[str, int] = {
     "NATIVE_MIN_LOGITS": 16 * 1024,
     "NATIVE_ROW_MAX_LOGITS": 1 << 19,
     "NATIVE_EXPECTED_MIN_LOGITS": 1 << 12,
-    "OPENMP_GRAIN_LOGITS": 2 * native.OPENMP_GRAIN_LOGITS,
-    "PTHREAD_MIN_LOGITS": native.PTHREAD_MIN_LOGITS,
-    "MAX_ROW_WINDOW": native.MAX_ROW_WINDOW,
 }
 
 # The paths pick() returns. NATIVE_ROWS / NATIVE_EDGES: the whole loss in the kernels, the
@@ -81,7 +77,7 @@ def native_usable(device_type: str, dtype: torch.dtype) -> bool:
         and not torch.jit.is_tracing()  # a trace would record the kernel's output as garbage
         and not functorch_active()
         and not forward_ad_active()
-        and native.active()
+        and _loader.active()
     )
 
 
@@ -122,7 +118,7 @@ def pick(
     if native_ok and op == "two_hot":
         return NATIVE_ROWS
     if native_ok and op == "hl_gauss":
-        rows = numel < t["NATIVE_ROW_MAX_LOGITS"] and window <= t["MAX_ROW_WINDOW"]
+        rows = numel < t["NATIVE_ROW_MAX_LOGITS"] and window <= MAX_ROW_WINDOW
         return NATIVE_ROWS if rows else NATIVE_EDGES
     dense = op == "probs" or numel <= t["DENSE_MAX_LOGITS"]
     if native_ok and numel >= t["NATIVE_MIN_LOGITS"]:
@@ -167,7 +163,7 @@ def force(
         THRESHOLDS.update(overrides)
         restore.callback(THRESHOLDS.update, saved)
         if native is not None:
-            restore.callback(set_enabled, set_enabled(native))
+            restore.callback(_loader.set_enabled, _loader.set_enabled(native))
         if threads is not None:
             restore.callback(_threads.set_mode, _threads.set_mode(threads))
         yield

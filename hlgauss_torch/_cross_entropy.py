@@ -1,13 +1,13 @@
-"""The fused cross-entropy: reduction folding, its autograd Function and the loss pipelines.
+"""The private ops behind :mod:`hlgauss_torch.functional`: the one caller of the kernels.
 
 ``CE_n = -sum_j p_nj log_softmax(l_n)_j`` with the reduction folded into the target
 (``loss = sum_n r_n CE_n``), against a dense target or a window of adjacent bins per row. The
-pipelines here (:func:`hl_gauss_loss`, :func:`two_hot_loss`, :func:`probs_loss`) check the
-tensors of one call, ask :func:`hlgauss_torch._backend.pick` for the implementation and run
-it: the native kernels, or the targets of :mod:`hlgauss_torch._targets` with the PyTorch
-cross-entropy here. :mod:`hlgauss_torch.functional` documents them; the modules call them
-with the numbers they derive once from their support (``window``, ``min_width``,
-``uniform``).
+pipelines here (:func:`hl_gauss_ce`, :func:`two_hot_ce`, :func:`probs_ce`, :func:`projection`,
+:func:`softmax_value`) check the tensors of one call, ask :func:`hlgauss_torch._backend.pick`
+for the implementation and run it: the native kernels (:mod:`hlgauss_torch.native._ops`), or
+the targets of :mod:`hlgauss_torch._targets` with the PyTorch cross-entropy here.
+:mod:`hlgauss_torch.functional` documents them and passes the numbers its support gives
+(``min_width``, ``uniform``).
 """
 
 from __future__ import annotations
@@ -18,9 +18,13 @@ import torch
 from torch import Tensor
 
 from . import _backend as B
-from . import native
 from ._autograd import may_overwrite_saved, no_autocast
-from ._targets import hl_gauss_window_accurate, hl_gauss_window_fast, two_hot_pair
+from ._targets import (
+    atom_projection,
+    hl_gauss_window_accurate,
+    hl_gauss_window_fast,
+    two_hot_pair,
+)
 from ._validation import (
     check_bins,
     check_same_device,
@@ -31,7 +35,7 @@ from ._validation import (
     prepare_target,
     window_size,
 )
-from ._validation import min_width as edges_min_width
+from .native import _ops as kernels
 
 _SCATTER_CHUNK_FRACTION = 16  # the backward's int64 window index stays <= 1/8 of the logits
 
@@ -205,7 +209,7 @@ def dense_cross_entropy(
     fewest autograd nodes, which is what small batches pay for.
     """
     if path in _NATIVE_CE:  # p as it is, no copy
-        return native.probs_cross_entropy(flat, p, fold.rows, fold.scale or 1.0, fold.per_row)
+        return kernels.probs_cross_entropy(flat, p, fold.rows, fold.scale or 1.0, fold.per_row)
     return logp_dot(flat, fold.scaled(p, inplace), fold.per_row)
 
 
@@ -225,7 +229,7 @@ def window_cross_entropy(flat: Tensor, start: Tensor, p: Tensor, fold: Folded, p
     """``CE`` with a target given in a window of bins per row (``start (N,)``, ``p (N, k)``)."""
     nw = fold.scaled(p)
     if path in _NATIVE_CE:
-        return native.cross_entropy(flat, start, nw, fold.per_row)
+        return kernels.cross_entropy(flat, start, nw, fold.per_row)
     if path == B.PLAIN_WINDOW:
         return plain_window_cross_entropy(flat, start, nw, fold.per_row)
     return WindowCrossEntropy.apply(flat.contiguous(), start, nw, fold.scale, fold.per_row)
@@ -310,7 +314,7 @@ def _native_result(
     return finish(out, batch, fold, weight, mask)
 
 
-def hl_gauss_loss(
+def hl_gauss_ce(
     logits: Tensor,
     target: Tensor,
     edges: Tensor,
@@ -321,25 +325,18 @@ def hl_gauss_loss(
     out_of_range: str,
     nan_policy: str,
     validate_args: bool,
-    window: int | None = None,
-    min_width: float | None = None,
-    uniform: tuple[float, float] | None = None,
+    min_width: float,
+    uniform: tuple[float, float] | None,
 ) -> Tensor:
-    """:func:`hlgauss_torch.functional.hl_gauss_loss` with the support's derived numbers.
+    """:func:`hlgauss_torch.functional.hl_gauss_loss` with the support's narrowest bin.
 
-    ``window``: bins per target (default: 6 sigma on each side; float64 always gets 9);
-    ``min_width``: the narrowest bin (default: from ``edges``, a device sync); ``uniform``:
-    ``(edges[0], bin_width)`` for uniform edges (fewer ops, an arithmetic bin lookup).
+    ``uniform`` is ``(edges[0], bin_width)`` for uniform edges (fewer ops, an arithmetic bin
+    lookup). Each target's window covers 6 sigma on each side (9 in float64).
     """
     num_bins = edges.numel() - 1
     batch, dtype = _check_call(logits, edges, "edges", num_bins, target, weight, mask)
     device_type = logits.device.type
-    if min_width is None:
-        min_width = uniform[1] if uniform is not None else edges_min_width(edges)
-    if window is None:
-        window = window_size(sigma, min_width, num_bins)
-    if dtype == torch.float64:  # float64 resolves the mass out to 9 sigma
-        window = max(window, window_size(sigma, min_width, num_bins, dtype))
+    window = window_size(sigma, min_width, num_bins, dtype)
     op = "hl_gauss" if out_of_range == "clip" else "hl_gauss_truncate"
     path = B.pick(op, device_type, dtype, logits.numel(), window)
     fused = path in _FUSED  # the kernel builds the target and counts NaN targets on the way
@@ -352,12 +349,12 @@ def hl_gauss_loss(
         if fused:
             scale = fold.scale or 1.0
             if path == B.NATIVE_ROWS:
-                out, nans = native.row_target_cross_entropy(
+                out, nans = kernels.row_target_cross_entropy(
                     flat, t, "hl_gauss", edges, uniform, fold.rows, scale, fold.per_row,
                     sigma=sigma, window=window,
                 )  # fmt: skip
             else:
-                out, nans = native.hl_gauss_cross_entropy(
+                out, nans = kernels.hl_gauss_cross_entropy(
                     flat, t, edges, sigma, window, uniform, fold.rows, scale, fold.per_row
                 )
             return _native_result(out, nans, nan_policy, validate_args, batch, fold, weight, mask)
@@ -374,7 +371,7 @@ def hl_gauss_loss(
         return finish(out, batch, fold, weight, mask)
 
 
-def two_hot_loss(
+def two_hot_ce(
     logits: Tensor,
     target: Tensor,
     centers: Tensor,
@@ -383,7 +380,7 @@ def two_hot_loss(
     mask: Tensor | None,
     nan_policy: str,
     validate_args: bool,
-    uniform: tuple[float, float] | None = None,
+    uniform: tuple[float, float] | None,
 ) -> Tensor:
     """:func:`hlgauss_torch.functional.two_hot_loss` with the centres' spacing.
 
@@ -400,7 +397,7 @@ def two_hot_loss(
     )
     flat, t, fold, mask, weight = inputs
     if path == B.NATIVE_ROWS:
-        out, nans = native.row_target_cross_entropy(
+        out, nans = kernels.row_target_cross_entropy(
             flat, t, "two_hot", centers, uniform, fold.rows, fold.scale or 1.0, fold.per_row
         )
         return _native_result(out, nans, nan_policy, validate_args, batch, fold, weight, mask)
@@ -415,7 +412,7 @@ def two_hot_loss(
         return finish(out, batch, fold, weight, mask)
 
 
-def probs_loss(
+def probs_ce(
     logits: Tensor,
     target_probs: Tensor,
     reduction: str,
@@ -444,3 +441,34 @@ def probs_loss(
         fold = Folded(flat.shape[0], reduction, weight, mask, dtype)
         out = dense_cross_entropy(flat, p, fold, path, inplace=False)
         return finish(out, batch, fold, weight, mask)
+
+
+def projection(q: Tensor, r: Tensor, g: Tensor, d: Tensor, centers: Tensor) -> Tensor:
+    """:func:`hlgauss_torch.functional.categorical_projection` after its argument checks.
+
+    ``q (*batch, K)`` in the compute dtype; ``r``, ``d`` of the batch's shape; ``g`` 0-d or of
+    the batch's shape.
+    """
+    k = centers.numel()
+    if B.pick("projection", q.device.type, q.dtype, q.numel()) == B.NATIVE:
+        out = kernels.c51_project(
+            q.reshape(-1, k), r.reshape(-1), g.reshape(-1), d.reshape(-1), centers
+        )
+        return out.reshape(q.shape)
+    return atom_projection(q, r, g, d, centers)
+
+
+def softmax_value(logits: Tensor, centers: Tensor) -> Tensor:
+    """:func:`hlgauss_torch.functional.value_from_logits` after its argument checks."""
+    dtype = compute_dtype(logits.dtype)
+    device_type = logits.device.type
+    requires_grad = logits.requires_grad or centers.requires_grad
+    path = B.pick("expected_value", device_type, dtype, logits.numel(), 0, requires_grad)
+    if path == B.NATIVE:
+        flat = logits.reshape(-1, logits.shape[-1])
+        if flat.dtype != dtype:
+            flat = flat.to(dtype)
+        return kernels.softmax_expectation(flat, centers).view(logits.shape[:-1])
+    with no_autocast(device_type):
+        probs = torch.softmax(logits.to(dtype), dim=-1)
+        return torch.matmul(probs, centers.to(dtype))

@@ -173,13 +173,13 @@ def two_hot_pair(target: Tensor, centers: Tensor) -> tuple[Tensor, Tensor]:
     return index, weights
 
 
-def hl_gauss_probs(
+def hl_gauss_dense(
     target: Tensor, edges: Tensor, sigma: float, out_of_range: str, min_width: float | None
 ) -> Tensor:
     """:func:`hlgauss_torch.functional.hl_gauss_probs` with the narrowest bin's width.
 
     ``min_width`` (used by ``"truncate"``) is computed from ``edges`` when None, which costs a
-    device sync; the modules pass the number they derived once.
+    device sync; the modules pass their support's.
     """
     check_support_device(target, edges, "edges", "target")
     dtype = compute_dtype(target.dtype)
@@ -188,3 +188,27 @@ def hl_gauss_probs(
     e = edges.to(dtype)
     y = hl_gauss_prepare(target.detach().to(dtype), e, sigma, out_of_range, min_width)
     return hl_gauss_weights((e - y.unsqueeze(-1)) / sigma, out_of_range)
+
+
+def atom_projection(q: Tensor, r: Tensor, g: Tensor, d: Tensor, centers: Tensor) -> Tensor:
+    """C51's projection in PyTorch ops (see ``functional.categorical_projection``).
+
+    Vectorised with two ``scatter_add`` calls along the atom dimension: indices stay inside
+    each row, and mass is conserved when ``Tz`` lands exactly on an atom, at both clamped ends
+    and for terminal rows.
+    """
+    k = centers.numel()
+    z = centers.to(q.dtype)
+    gz = (g * (1.0 - d)).unsqueeze(-1) * z  # (*batch, K)
+    r = r.unsqueeze(-1)
+    tz = torch.clamp(r + gz, z[0], z[-1])
+    tz_idx = torch.nan_to_num(tz, nan=0.0).contiguous()
+    lower = (torch.bucketize(tz_idx, z, right=True) - 1).clamp(0, k - 2)
+    z_lo, z_hi = z[lower], z[lower + 1]
+    # Tz - z_lo as r + (gamma z_j - z_lo): no cancellation of r against a large |z| (exact
+    # for gamma = 1); clamping the ratio handles the clamped ends.
+    frac = ((r + (gz - z_lo)) / (z_hi - z_lo)).clamp_(0.0, 1.0)
+    out = torch.zeros_like(q)
+    out.scatter_add_(-1, lower, q * (1.0 - frac))
+    out.scatter_add_(-1, lower + 1, q * frac)
+    return out

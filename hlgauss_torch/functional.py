@@ -3,7 +3,7 @@
 Everything the modules in :mod:`hlgauss_torch.losses` do lives here once, as the maths with
 its argument checks; where faster implementations of the same maths exist (the native
 kernels; a window of bins per row for large batches), the choice is made behind one private
-call (:mod:`hlgauss_torch._backend`). Conventions:
+call (:mod:`hlgauss_torch._cross_entropy`). Conventions:
 
 * bins are always the **last** dimension: logits and probabilities are ``(*batch, K)``;
 * scalar targets are ``(*batch)`` or ``(*batch, 1)`` (the layout of Stable-Baselines3);
@@ -27,7 +27,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from . import _backend, _cross_entropy, _deprecation, _targets, native
+from . import _cross_entropy, _targets
 from ._autograd import no_autocast
 from ._validation import (
     NAN_POLICIES,
@@ -43,32 +43,22 @@ from ._validation import (
     check_support_device,
     compute_dtype,
 )
+from ._validation import min_width as edges_min_width
+from .support import Support
 
 __all__ = [
     "categorical_entropy",
     "categorical_projection",
     "cross_entropy_with_probs",
-    "expected_value",
     "hl_gauss_loss",
     "hl_gauss_probs",
     "out_of_support_fraction",
+    "probs_from_logits",
     "probs_to_value",
     "two_hot_loss",
     "two_hot_probs",
+    "value_from_logits",
 ]
-
-# NanPolicy, OutOfRange, Reduction and check_choice are importable from here for the modules.
-# The sizes (logits, rows x bins) at which the losses change implementation, from the one table
-# in hlgauss_torch._backend.THRESHOLDS; they change speed only, never results.
-#: Up to this many logits, a dense target and PyTorch's ``log_softmax`` autograd.
-DENSE_MAX_LOGITS = _backend.THRESHOLDS["DENSE_MAX_LOGITS"]
-#: From this many logits, a cross-entropy against given probabilities runs in the kernels.
-NATIVE_MIN_LOGITS = _backend.THRESHOLDS["NATIVE_MIN_LOGITS"]
-#: From this many logits, the native HL-Gauss loss builds its window edges in a first pass.
-NATIVE_ROW_MAX_LOGITS = _backend.THRESHOLDS["NATIVE_ROW_MAX_LOGITS"]
-#: From this many logits, :func:`expected_value` without a gradient runs in the kernels.
-NATIVE_EXPECTED_MIN_LOGITS = _backend.THRESHOLDS["NATIVE_EXPECTED_MIN_LOGITS"]
-
 
 # --------------------------------------------------------------------------------------------
 # HL-Gauss
@@ -81,6 +71,7 @@ def hl_gauss_probs(
     sigma: float,
     *,
     out_of_range: OutOfRange = "clip",
+    support: Support | None = None,
 ) -> Tensor:
     """HL-Gauss target distribution (paper §3.1, Imani & White 2018).
 
@@ -97,6 +88,8 @@ def hl_gauss_probs(
             the paper's listing, the Gaussian at ``y`` renormalised over the support, which
             tends to one-hot on the end bin as ``y`` moves away (computed in log space, so it
             never turns into 0/0 as the listing does about 6 sigma out).
+        support: The :class:`~hlgauss_torch.Support` of ``edges``, when known (the modules
+            pass theirs): its narrowest bin saves ``"truncate"`` a device read per call.
 
     Returns:
         ``(*batch, K)`` probabilities in at least float32.
@@ -109,7 +102,25 @@ def hl_gauss_probs(
         tensor([1., 1.])
     """
     check_choice("out_of_range", out_of_range, OUT_OF_RANGE)
-    return _targets.hl_gauss_probs(target, edges, sigma, out_of_range, None)
+    min_width = None if support is None else _geometry(support, edges, "edges")[0]
+    return _targets.hl_gauss_dense(target, edges, sigma, out_of_range, min_width)
+
+
+def _geometry(
+    support: Support, bins: Tensor, name: str
+) -> tuple[float, tuple[float, float] | None]:
+    """The narrowest width and ``(origin, spacing)`` (uniform supports) of ``support``.
+
+    Raises unless ``support`` has as many entries as ``bins`` (its tensor on the logits' device).
+    """
+    entries = support.num_bins + (name == "edges")
+    if entries != bins.numel():
+        raise ValueError(
+            f"support has {entries} {name} but {name} has {bins.numel()}: pass the support "
+            f"that {name} come from"
+        )
+    spacing = support.spacing
+    return support.min_width, None if spacing is None else (support.min_value, spacing)
 
 
 def hl_gauss_loss(
@@ -124,6 +135,7 @@ def hl_gauss_loss(
     out_of_range: OutOfRange = "clip",
     nan_policy: NanPolicy = "raise",
     validate_args: bool = True,
+    support: Support | None = None,
 ) -> Tensor:
     """HL-Gauss cross-entropy ``CE(p(y), logits)`` (paper §3.1, eq. 3.1).
 
@@ -148,6 +160,9 @@ def hl_gauss_loss(
         nan_policy: ``"raise"`` (default): a NaN target raises ``ValueError`` (checked in eager
             mode only). ``"ignore"``: NaN targets are masked out.
         validate_args: ``False`` skips the NaN check (which costs a device sync).
+        support: The :class:`~hlgauss_torch.Support` of ``edges``, when known (the modules
+            pass theirs): its narrowest bin width and uniform spacing save a device read per
+            call and let uniform bins take an arithmetic bin lookup.
 
     Returns:
         The loss in at least float32: a scalar, or ``(*batch)`` for ``reduction="none"``.
@@ -164,9 +179,13 @@ def hl_gauss_loss(
     check_choice("reduction", reduction, REDUCTIONS)
     check_choice("out_of_range", out_of_range, OUT_OF_RANGE)
     check_choice("nan_policy", nan_policy, NAN_POLICIES)
-    return _cross_entropy.hl_gauss_loss(
+    if support is None:
+        min_width, uniform = edges_min_width(edges), None
+    else:
+        min_width, uniform = _geometry(support, edges, "edges")
+    return _cross_entropy.hl_gauss_ce(
         logits, target, edges, sigma, reduction, weight, mask, out_of_range, nan_policy,
-        validate_args,
+        validate_args, min_width, uniform,
     )  # fmt: skip
 
 
@@ -175,7 +194,6 @@ def hl_gauss_loss(
 # --------------------------------------------------------------------------------------------
 
 
-@_deprecation.legacy_arguments(renamed={"locations": "centers"})
 def two_hot_probs(target: Tensor, centers: Tensor) -> Tensor:
     """Two-Hot target distribution (paper §3.1, eq. 3.3 with the weights the right way round).
 
@@ -202,7 +220,6 @@ def two_hot_probs(target: Tensor, centers: Tensor) -> Tensor:
     return out.scatter_add_(-1, index, weights)
 
 
-@_deprecation.legacy_arguments(renamed={"locations": "centers"})
 def two_hot_loss(
     logits: Tensor,
     target: Tensor,
@@ -213,6 +230,7 @@ def two_hot_loss(
     mask: Tensor | None = None,
     nan_policy: NanPolicy = "raise",
     validate_args: bool = True,
+    support: Support | None = None,
 ) -> Tensor:
     """Two-Hot cross-entropy (paper §3.1; MuZero's value loss).
 
@@ -225,6 +243,8 @@ def two_hot_loss(
         mask: As in :func:`hl_gauss_loss`.
         nan_policy: As in :func:`hl_gauss_loss`.
         validate_args: As in :func:`hl_gauss_loss`.
+        support: The :class:`~hlgauss_torch.Support` of ``centers``, when known: uniform
+            centres then take an arithmetic pair lookup.
 
     Returns:
         The loss in at least float32.
@@ -238,8 +258,9 @@ def two_hot_loss(
     """
     check_choice("reduction", reduction, REDUCTIONS)
     check_choice("nan_policy", nan_policy, NAN_POLICIES)
-    return _cross_entropy.two_hot_loss(
-        logits, target, centers, reduction, weight, mask, nan_policy, validate_args
+    uniform = None if support is None else _geometry(support, centers, "centers")[1]
+    return _cross_entropy.two_hot_ce(
+        logits, target, centers, reduction, weight, mask, nan_policy, validate_args, uniform
     )
 
 
@@ -248,7 +269,6 @@ def two_hot_loss(
 # --------------------------------------------------------------------------------------------
 
 
-@_deprecation.legacy_arguments(renamed={"locations": "centers"})
 def categorical_projection(
     next_probs: Tensor,
     rewards: Tensor,
@@ -301,26 +321,7 @@ def categorical_projection(
             g = as_batch(discounts, batch, "discounts", "next_probs").to(dtype)
         else:
             g = torch.as_tensor(discounts, dtype=dtype, device=q.device)
-        # g is 0-d or of the batch's shape, like r
-        if _backend.pick("projection", q.device.type, dtype, q.numel()) == _backend.NATIVE:
-            out = native.categorical_projection(
-                q.reshape(-1, k), r.reshape(-1), g.reshape(-1), d.reshape(-1), centers
-            )
-            return out.reshape(q.shape)
-        z = centers.to(dtype)
-        gz = (g * (1.0 - d)).unsqueeze(-1) * z  # (*batch, K)
-        r = r.unsqueeze(-1)
-        tz = torch.clamp(r + gz, z[0], z[-1])
-        tz_idx = torch.nan_to_num(tz, nan=0.0).contiguous()
-        lower = (torch.bucketize(tz_idx, z, right=True) - 1).clamp(0, k - 2)
-        z_lo, z_hi = z[lower], z[lower + 1]
-        # Tz - z_lo as r + (gamma z_j - z_lo): no cancellation of r against a large |z| (exact
-        # for gamma = 1); clamping the ratio handles the clamped ends.
-        frac = ((r + (gz - z_lo)) / (z_hi - z_lo)).clamp_(0.0, 1.0)
-        out = torch.zeros_like(q)
-        out.scatter_add_(-1, lower, q * (1.0 - frac))
-        out.scatter_add_(-1, lower + 1, q * frac)
-        return out
+        return _cross_entropy.projection(q, r, g, d, centers)
 
 
 def cross_entropy_with_probs(
@@ -351,7 +352,7 @@ def cross_entropy_with_probs(
         0.6931
     """
     check_choice("reduction", reduction, REDUCTIONS)
-    return _cross_entropy.probs_loss(logits, target_probs, reduction, weight, mask)
+    return _cross_entropy.probs_ce(logits, target_probs, reduction, weight, mask)
 
 
 # --------------------------------------------------------------------------------------------
@@ -374,34 +375,41 @@ def probs_to_value(probs: Tensor, centers: Tensor) -> Tensor:
         return torch.matmul(probs.to(dtype), centers.to(dtype))
 
 
-def expected_value(logits: Tensor, centers: Tensor) -> Tensor:
+def value_from_logits(logits: Tensor, centers: Tensor) -> Tensor:
     """Expected value of ``softmax(logits)`` over ``centers``: ``(*batch, K) -> (*batch)``.
 
-    Computed in at least float32, differentiable with respect to the logits. Where no
+    The readout of every loss, head and policy. Computed in at least float32 (the logits'
+    dtype if wider, autocast off), differentiable with respect to the logits. Where no
     gradient is needed (``torch.no_grad()``, or logits and centres that do not require one),
-    CPU float32/float64 inputs take the native kernel: one pass, no ``(*batch, K)``
-    probabilities (a categorical DQN's TD targets, PPO's value readout), from
-    :data:`NATIVE_EXPECTED_MIN_LOGITS` logits.
+    large CPU batches take the native kernel: one pass, no ``(*batch, K)`` probabilities (a
+    categorical DQN's TD targets, PPO's value readout).
 
     Examples:
         >>> import torch
-        >>> expected_value(torch.zeros(3), torch.tensor([-1.0, 0.0, 4.0]))
+        >>> value_from_logits(torch.zeros(3), torch.tensor([-1.0, 0.0, 4.0]))
         tensor(1.)
     """
     check_bins(logits, centers.numel())
     check_support_device(logits, centers, "centers", "logits")
+    return _cross_entropy.softmax_value(logits, centers)
+
+
+def probs_from_logits(logits: Tensor, num_bins: int | None = None) -> Tensor:
+    """Predicted probabilities ``softmax(logits)``: ``(*batch, K) -> (*batch, K)``.
+
+    In at least float32 (the dtype rule of :func:`value_from_logits`). ``num_bins``, if given,
+    is checked against the last dimension.
+
+    Examples:
+        >>> import torch
+        >>> probs_from_logits(torch.zeros(2, 4), num_bins=4)[0]
+        tensor([0.2500, 0.2500, 0.2500, 0.2500])
+    """
+    if num_bins is not None:
+        check_bins(logits, num_bins)
     dtype = compute_dtype(logits.dtype)
-    device_type = logits.device.type
-    requires_grad = logits.requires_grad or centers.requires_grad
-    path = _backend.pick("expected_value", device_type, dtype, logits.numel(), 0, requires_grad)
-    if path == _backend.NATIVE:
-        flat = logits.reshape(-1, logits.shape[-1])
-        if flat.dtype != dtype:
-            flat = flat.to(dtype)
-        return native.expected_value(flat, centers).view(logits.shape[:-1])
-    with no_autocast(device_type):
-        probs = torch.softmax(logits.to(dtype), dim=-1)
-        return torch.matmul(probs, centers.to(dtype))
+    with no_autocast(logits.device.type):
+        return torch.softmax(logits.to(dtype), dim=-1)
 
 
 def categorical_entropy(logits: Tensor) -> Tensor:

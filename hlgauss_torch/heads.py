@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
+from typing import ClassVar
 
 import torch
 from torch import Tensor, nn
 
-from . import _deprecation
 from . import functional as F
-from .support import SupportModule, validate_support
+from .support import Support, SupportKind, SupportModule, validate_support
 
 __all__ = ["CategoricalHead", "init_categorical_bias_"]
 
@@ -28,8 +28,10 @@ def _target_distribution(
                 f"{type(loss).__name__} has no 'centers' buffer and 'transform_to_probs' "
                 "method: pass a loss of this package or a 1-D tensor of bin centres"
             )
-        ends = getattr(loss, "edges", centers)
-        return centers, to_probs, float(ends[0]), float(ends[-1])
+        support = getattr(loss, "support", None)
+        if isinstance(support, Support):
+            return centers, to_probs, support.min_value, support.max_value
+        return centers, to_probs, float(centers[0]), float(centers[-1])
     centers = validate_support(loss_or_centers, "centers", min_size=2)
     return centers, lambda t: F.two_hot_probs(t, centers), float(centers[0]), float(centers[-1])
 
@@ -152,7 +154,8 @@ class CategoricalHead(SupportModule):
 
     Args:
         in_features: Size of the input features.
-        centers: ``(K,)`` values the bins stand for, e.g. ``loss.centers``.
+        centers: ``(K,)`` values the bins stand for, e.g. ``loss.centers``, or a
+            :class:`~hlgauss_torch.Support` (e.g. ``loss.support``), whose centres it reads.
         n_outputs: Number of values predicted per input; ``None`` (default) drops that
             dimension, giving ``(*batch, K)`` logits.
         bias: Whether the linear layer has a bias.
@@ -161,6 +164,12 @@ class CategoricalHead(SupportModule):
             :meth:`for_loss` uses the loss's own target distribution instead.
 
     Every argument after ``centers`` is keyword-only.
+
+    Attributes:
+        support: The :class:`~hlgauss_torch.Support`. Assigning a new one replaces the
+            ``centers`` buffer only: the linear layer's rows (one block of ``K`` per output)
+            are the caller's to resize.
+        centers: ``(K,)`` centres (a buffer).
 
     Examples:
         >>> import torch
@@ -180,29 +189,29 @@ class CategoricalHead(SupportModule):
 
     centers: Tensor
     _support_buffers = ("centers",)
+    _support_kind: ClassVar[SupportKind | None] = None  # either: the head reads the centres
 
-    @_deprecation.legacy_arguments(positional=3, legacy=("n_outputs", "bias"))
     def __init__(
         self,
         in_features: int,
-        centers: Tensor | Sequence[float],
+        centers: Tensor | Sequence[float] | Support,
         *,
         n_outputs: int | None = None,
         bias: bool = True,
         init_value: float | Sequence[float] | Tensor | None = None,
     ) -> None:
         super().__init__()
-        c = torch.as_tensor(centers, dtype=torch.float32).detach().clone()
-        if c.ndim != 1 or c.numel() < 2:
-            raise ValueError(f"centers must be 1-D with at least 2 entries, got {tuple(c.shape)}")
+        support = centers if isinstance(centers, Support) else Support.from_centers(centers)
         if n_outputs is not None and n_outputs < 1:
             raise ValueError(f"n_outputs must be >= 1 or None, got {n_outputs}")
         self.n_outputs = n_outputs
-        self.num_bins = int(c.numel())
+        self.support = support
         self.linear = nn.Linear(in_features, (n_outputs or 1) * self.num_bins, bias=bias)
-        self.register_buffer("centers", c)
         if init_value is not None:
-            self._init_value(c, init_value)
+            self._init_value(self.centers, init_value)
+
+    def _support_changed(self) -> None:
+        self.num_bins = self._support.num_bins
 
     def _init_value(
         self,
@@ -214,7 +223,6 @@ class CategoricalHead(SupportModule):
         init_categorical_bias_(self.linear, loss_or_centers, value, n_outputs=self.n_outputs)
 
     @classmethod
-    @_deprecation.legacy_arguments(positional=3, legacy=("n_outputs", "bias"))
     def for_loss(
         cls,
         in_features: int,
@@ -229,10 +237,13 @@ class CategoricalHead(SupportModule):
         ``init_value``, if given, starts the head at that prediction with the loss's own
         target distribution (:func:`init_categorical_bias_`).
         """
-        centers = getattr(loss, "centers", None)
-        if not isinstance(centers, Tensor):
-            raise TypeError(f"{type(loss).__name__} has no 'centers' buffer")
-        head = cls(in_features, centers, n_outputs=n_outputs, bias=bias)
+        support = getattr(loss, "support", None)
+        if not isinstance(support, Support):
+            raise TypeError(
+                f"{type(loss).__name__} has no 'support': pass a loss of this package, or build "
+                "the head from centres with CategoricalHead(in_features, centers)"
+            )
+        head = cls(in_features, support, n_outputs=n_outputs, bias=bias)
         if init_value is not None:
             head._init_value(loss, init_value)
         return head
@@ -264,7 +275,7 @@ class CategoricalHead(SupportModule):
         ``n_outputs`` is None), in at least float32.
         """
         self._check_logits(logits)
-        return torch.softmax(logits.to(torch.promote_types(logits.dtype, torch.float32)), -1)
+        return F.probs_from_logits(logits)
 
     def value_from_logits(self, logits: Tensor) -> Tensor:
         """Expected value over the bins of this head's logits, as the losses' method of this name.
@@ -273,17 +284,7 @@ class CategoricalHead(SupportModule):
         ``n_outputs`` is None), in at least float32.
         """
         self._check_logits(logits)
-        return F.expected_value(logits, self.centers)
-
-    def probs(self, x: Tensor) -> Tensor:
-        """Deprecated: probabilities from input features; use ``probs_from_logits(head(x))``."""
-        _deprecation.warn("CategoricalHead.probs(x)", "head.probs_from_logits(head(x))")
-        return self.probs_from_logits(self(x))
-
-    def value(self, x: Tensor) -> Tensor:
-        """Deprecated: the value from input features; use ``value_from_logits(head(x))``."""
-        _deprecation.warn("CategoricalHead.value(x)", "head.value_from_logits(head(x))")
-        return F.expected_value(self(x), self.centers)
+        return F.value_from_logits(logits, self.centers)
 
     def extra_repr(self) -> str:
         """The constructor arguments shown by ``repr``."""

@@ -9,15 +9,17 @@ loss, head and projection:
 * **centers** ``z_0 < ... < z_{K-1}`` alone, the atoms of Two-Hot (§3.1) and C51 (§3.2),
   where the readout is ``sum_i p_i z_i`` (:func:`uniform_centers` builds uniform ones).
 
-All tensors here are 1-D; the losses keep them as buffers.
+:class:`Support` holds one support, built and validated once: the losses, the projection and
+:class:`~hlgauss_torch.CategoricalHead` own one each (``module.support``) and keep its tensors
+as buffers. All tensors here are 1-D.
 """
 
 from __future__ import annotations
 
 import math
 import numbers
-from collections.abc import Mapping, Sequence
-from typing import Any, ClassVar
+from collections.abc import Sequence
+from typing import Any, ClassVar, Literal
 
 import torch
 from torch import Tensor
@@ -26,6 +28,7 @@ from .transforms import ValueTransform
 
 __all__ = [
     "SIGMA_MIN_RATIO",
+    "Support",
     "bin_centers",
     "check_integer",
     "check_range",
@@ -197,16 +200,6 @@ def uniform_centers(
     ).to(dtype)
 
 
-def uniform_locations(
-    min_value: float, max_value: float, num_bins: int, dtype: torch.dtype = torch.float32
-) -> Tensor:
-    """Deprecated name of :func:`uniform_centers` (the package calls atoms ``centers``)."""
-    from ._deprecation import warn
-
-    warn("uniform_locations", "uniform_centers")
-    return uniform_centers(min_value, max_value, num_bins, dtype)
-
-
 def bin_centers(edges: Tensor) -> Tensor:
     """Centres ``(e_i + e_{i+1}) / 2`` of the bins with the given edges, shape ``(K,)``.
 
@@ -326,23 +319,324 @@ def padded_range(
     return round(min_value - margin, 9), round(max_value + margin, 9)
 
 
-class SupportModule(torch.nn.Module):
-    """A module whose support buffers keep at least float32 under ``.half()`` and friends.
+SupportLike = Tensor | Sequence[float]
+SupportKind = Literal["edges", "centers"]
+_MIN_ENTRIES = {"edges": 3, "centers": 2}
+_WORDS = {"edges": "bin edges", "centers": "bin centres"}
 
-    The base of the losses, the head and the SB3 policies (not part of the public API). It
-    also loads state dicts saved under the earlier names of its buffers (``_renamed_buffers``).
+
+class Support:
+    """One categorical support: its bins' edges or centres, and the geometry derived from them.
+
+    An immutable value, built and validated once. A support is defined either by
+
+    * ``K + 1`` **edges** (``kind == "edges"``): HL-Gauss's histogram bins, whose centres
+      ``(e_i + e_{i+1}) / 2`` are read out; or by
+    * ``K`` **centres** (``kind == "centers"``): the atoms of Two-Hot and C51, which have no
+      edges (their targets interpolate between neighbouring atoms).
+
+    The tensors live on the CPU, in float32 unless they were given in float64; a module that
+    holds the support keeps copies on its own device as buffers. The derived numbers are
+    Python floats, so that reading them never synchronises with a device.
+
+    Args:
+        values: The defining tensor (strictly increasing and finite), as the constructors
+            below build it; prefer :meth:`uniform`, :meth:`from_edges` or :meth:`from_centers`.
+        kind: ``"edges"`` or ``"centers"``: what ``values`` are.
+
+    Examples:
+        >>> s = Support.uniform(0.0, 1.0, 4)
+        >>> s.edges, s.centers
+        (tensor([0.0000, 0.2500, 0.5000, 0.7500, 1.0000]), tensor([0.1250, 0.3750, 0.6250, 0.8750]))
+        >>> s.grow(above=2).max_value, s.spacing
+        (1.5, 0.25)
+        >>> Support.uniform(-1.0, 1.0, 3, kind="centers").centers
+        tensor([-1.,  0.,  1.])
+    """
+
+    __slots__ = (
+        "_centers", "_edges", "_hi", "_kind", "_lo", "_mean", "_min", "_spacing", "_values",
+    )  # fmt: skip
+
+    def __init__(self, values: SupportLike, kind: SupportKind) -> None:
+        if kind not in _MIN_ENTRIES:
+            raise ValueError(f"kind must be 'edges' or 'centers', got {kind!r}")
+        with torch.device("cpu"):  # never on an ambient meta or GPU default device
+            t = validate_support(values, kind, min_size=_MIN_ENTRIES[kind]).cpu()
+            if t.dtype != torch.float64:
+                t = t.to(torch.float32)
+            t.requires_grad_(False)
+            v = t.to(torch.float64)
+            widths = v[1:] - v[:-1]
+            self._kind: SupportKind = kind
+            self._values = t
+            self._edges = t if kind == "edges" else None
+            self._centers = bin_centers(t) if kind == "edges" else t
+            self._lo, self._hi = float(v[0]), float(v[-1])
+            self._min = float(widths.min())
+            self._mean = float(v[-1] - v[0]) / widths.numel()
+            self._spacing = _uniform_spacing(v, t.dtype)
+
+    @classmethod
+    def uniform(
+        cls,
+        min_value: float,
+        max_value: float,
+        num_bins: int,
+        *,
+        kind: SupportKind = "edges",
+        dtype: torch.dtype = torch.float32,
+    ) -> Support:
+        """``num_bins`` uniform bins on ``[min_value, max_value]``.
+
+        ``kind="edges"`` (HL-Gauss): edges ``linspace(min_value, max_value, K + 1)``, the
+        paper's Appendix A. ``kind="centers"`` (Two-Hot, C51): atoms ``linspace(min_value,
+        max_value, K)``.
+
+        Raises:
+            ValueError: For ends that are not finite with ``min_value < max_value``, fewer
+                than 2 bins, or a range too narrow for ``K`` distinct values in ``dtype``.
+            TypeError: For arguments that are not real numbers (``num_bins`` an integer).
+        """
+        make = uniform_edges if kind == "edges" else uniform_centers
+        with torch.device("cpu"):
+            values = make(min_value, max_value, num_bins, dtype)
+        if not bool((values[1:] > values[:-1]).all()):
+            raise ValueError(
+                f"[{min_value}, {max_value}] is too narrow for {values.numel()} distinct "
+                f"{_WORDS.get(kind, kind)} in {dtype}: adjacent ones round to the same number; "
+                "use fewer bins or a wider range"
+            )
+        return cls(values, kind)
+
+    @classmethod
+    def from_edges(cls, edges: SupportLike) -> Support:
+        """HL-Gauss bins from ``(K + 1,)`` strictly increasing, finite edges."""
+        return cls(edges, "edges")
+
+    @classmethod
+    def from_centers(cls, centers: SupportLike) -> Support:
+        """Two-Hot / C51 atoms from ``(K,)`` strictly increasing, finite centres."""
+        return cls(centers, "centers")
+
+    @property
+    def kind(self) -> SupportKind:
+        """``"edges"`` (histogram bins) or ``"centers"`` (atoms): what defines the support."""
+        return self._kind
+
+    @property
+    def edges(self) -> Tensor | None:
+        """``(K + 1,)`` bin edges, or ``None`` for a support of atoms (a copy)."""
+        return None if self._edges is None else self._edges.clone()
+
+    @property
+    def centers(self) -> Tensor:
+        """``(K,)`` values the bins stand for: the bin centres, or the atoms (a copy)."""
+        return self._centers.clone()
+
+    @property
+    def values(self) -> Tensor:
+        """The defining tensor: the edges, or the centres (a copy)."""
+        return self._values.clone()
+
+    @property
+    def widths(self) -> Tensor:
+        """Widths of the bins (``(K,)``), or the spacings of the atoms (``(K - 1,)``)."""
+        return self._values[1:] - self._values[:-1]
+
+    @property
+    def dtype(self) -> torch.dtype:
+        """The tensors' dtype (float32, or float64 when given in float64)."""
+        return self._values.dtype
+
+    @property
+    def num_bins(self) -> int:
+        """Number of bins ``K`` (the logits' last dimension)."""
+        return int(self._centers.numel())
+
+    @property
+    def min_value(self) -> float:
+        """The lower bound: the first edge, or the first atom."""
+        return self._lo
+
+    @property
+    def max_value(self) -> float:
+        """The upper bound: the last edge, or the last atom."""
+        return self._hi
+
+    @property
+    def min_width(self) -> float:
+        """The narrowest bin's width (or the closest atoms' spacing)."""
+        return self._min
+
+    @property
+    def mean_width(self) -> float:
+        """``(max_value - min_value)`` over the number of bins (or of atom spacings)."""
+        return self._mean
+
+    @property
+    def is_uniform(self) -> bool:
+        """Whether the bins are uniform (to the dtype's rounding)."""
+        return self._spacing is not None
+
+    @property
+    def spacing(self) -> float | None:
+        """The uniform bin width (or atom spacing); ``None`` for non-uniform supports."""
+        return self._spacing
+
+    def grow(self, below: int = 0, above: int = 0) -> Support:
+        """A support with ``below`` / ``above`` more bins of the same width at its ends.
+
+        The old edges (or centres) keep their exact values; the new ones are
+        ``min_value - j w`` and ``max_value + j w``, computed in float64 and rounded once.
+
+        Raises:
+            ValueError: For a negative count, or a non-uniform support, where the width of
+                the new bins would be a guess (build the wider support explicitly with
+                :meth:`from_edges` / :meth:`from_centers`).
+
+        Examples:
+            >>> Support.uniform(0.0, 1.0, 2).grow(below=1).edges
+            tensor([-0.5000,  0.0000,  0.5000,  1.0000])
+        """
+        for name, count in (("below", below), ("above", above)):
+            check_integer(name, count)
+            if count < 0:
+                raise ValueError(f"{name} must be >= 0, got {count}")
+        if not (below or above):
+            return self
+        if self._spacing is None:
+            w = self.widths
+            raise ValueError(
+                f"cannot grow a non-uniform support (bin widths from {float(w.min()):.6g} to "
+                f"{float(w.max()):.6g}): the new bins' width is ambiguous; build the wider "
+                f"support explicitly with Support.from_{self._kind}(...)"
+            )
+        v = self._values.to(torch.float64)
+        f64 = torch.float64
+        lo = v[0] - self._spacing * torch.arange(below, 0, -1, dtype=f64, device="cpu")
+        hi = v[-1] + self._spacing * torch.arange(1, above + 1, dtype=f64, device="cpu")
+        grown = torch.cat([lo.to(self.dtype), self._values, hi.to(self.dtype)])
+        return Support(grown, self._kind)
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, Support):
+            return NotImplemented
+        return self._kind == other._kind and torch.equal(self._values, other._values)
+
+    def __hash__(self) -> int:
+        return hash((self._kind, tuple(self._values.tolist())))
+
+    def __repr__(self) -> str:
+        shape = f"uniform, spacing={self._spacing:.6g}" if self._spacing else "non-uniform"
+        return (
+            f"Support(kind={self._kind!r}, num_bins={self.num_bins}, min_value="
+            f"{self.min_value:g}, max_value={self.max_value:g}, {shape})"
+        )
+
+
+def _uniform_spacing(values: Tensor, dtype: torch.dtype) -> float | None:
+    """The spacing of float64 ``values`` when they are ``linspace`` to ``dtype``'s rounding.
+
+    Uniform supports take an arithmetic bin lookup, which needs to be right only to within
+    rounding (the kernels and the windowed targets allow for it).
+    """
+    lo, hi, n = float(values[0]), float(values[-1]), values.numel()
+    ref = torch.linspace(lo, hi, n, dtype=torch.float64)
+    tol = 4.0 * torch.finfo(dtype).eps * max(abs(lo), abs(hi))
+    if float((values - ref).abs().max()) > tol:
+        return None
+    return (hi - lo) / (n - 1)
+
+
+class SupportModule(torch.nn.Module):
+    """A module that owns a :class:`Support` and keeps its tensors as buffers.
+
+    The base of the losses, the projection and the head (not part of the public API).
+    ``module.support`` returns the support; assigning a new one re-registers the buffers
+    named in ``_support_buffers`` (on the module's device, in at least float32) and calls
+    :meth:`_support_changed`, so whatever derives from the support follows it. Assigning
+    one of those buffers (``loss.edges = t``) assigns the support they define.
+    ``load_state_dict`` rebuilds the support from the loaded buffer, so a state dict with
+    another number of bins loads (and a corrupt one is refused with the reason).
 
     ``model.half()`` or ``model.to(torch.bfloat16)`` casts every floating-point buffer. For a
     support that would round the bin edges, centres or atoms (bfloat16 keeps 3 significant
     digits: 9.602 becomes 9.625), silently changing targets and readouts, while the losses
-    compute in float32 anyway. The buffers named in ``_support_buffers`` therefore follow
-    device moves and casts to float32 or wider, but keep their values and dtype when cast to
-    a narrower float.
+    compute in float32 anyway. The support buffers therefore follow device moves and casts to
+    float32 or wider, but keep their values and dtype when cast to a narrower float.
     """
 
     _support_buffers: tuple[str, ...] = ()
-    #: ``{old: new}`` buffer names: a state dict saved under an old name loads into the new one
-    _renamed_buffers: ClassVar[Mapping[str, str]] = {}
+    #: the support kind this module needs (``None``: either; a head reads the centres)
+    _support_kind: ClassVar[SupportKind | None] = None
+    _support: Support
+
+    @property
+    def support(self) -> Support:
+        """The :class:`Support`; assign a new one to change it (what derives from it follows)."""
+        return self._support
+
+    @support.setter
+    def support(self, value: Support) -> None:
+        self._set_support(value)
+
+    def _set_support(self, support: Support, dtype: torch.dtype | None = None) -> None:
+        name = type(self).__name__
+        if not isinstance(support, Support):
+            raise TypeError(
+                f"{name}.support must be a hlgauss_torch.Support, got {type(support).__name__}: "
+                "build one with Support.uniform(...), Support.from_edges(...) or "
+                "Support.from_centers(...)"
+            )
+        need = self._support_kind
+        if need is not None and support.kind != need:
+            raise ValueError(
+                f"{name} needs a support of {_WORDS[need]} (Support.uniform(..., kind={need!r}) "
+                f"or Support.from_{need}(...)), got one of {_WORDS[support.kind]}"
+            )
+        self._check_support(support)
+        current = self._buffers.get("centers")
+        device = current.device if current is not None else torch.empty(()).device
+        if dtype is None:
+            dtype = support.dtype
+            if current is not None and current.dtype.itemsize > dtype.itemsize:
+                dtype = current.dtype  # a module cast to float64 stays in float64
+        for buffer in self._support_buffers:
+            values = support._centers if buffer == "centers" else support._values
+            self.register_buffer(buffer, values.to(device=device, dtype=dtype, copy=True))
+        self.__dict__["_support"] = support
+        self._support_changed()
+
+    def _check_support(self, support: Support) -> None:
+        """Raises if this module cannot use ``support`` (before anything changes)."""
+
+    def _support_changed(self) -> None:
+        """Re-derives what depends on the support (called after each assignment)."""
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        if name in self._support_buffers and "_support" in self.__dict__:
+            self._assign_buffer(name, value)
+            return
+        super().__setattr__(name, value)
+
+    def _assign_buffer(self, name: str, value: Any) -> None:
+        """``module.<buffer> = t``: the support ``t`` defines, or ``t`` if it is the derived one."""
+        defining = "edges" if "edges" in self._support_buffers else "centers"
+        if name == defining:
+            self.support = Support(value, self._support.kind if defining == "edges" else "centers")
+            return
+        current = self._buffers[name]
+        if (
+            isinstance(value, Tensor)
+            and current is not None
+            and torch.equal(value.to(current), current)
+        ):
+            return  # the centres these edges already imply
+        raise AttributeError(
+            f"{type(self).__name__}.{name} are derived from its {defining}: assign "
+            f"module.support (or module.{defining}) instead"
+        )
 
     def _load_from_state_dict(
         self,
@@ -354,12 +648,26 @@ class SupportModule(torch.nn.Module):
         unexpected_keys: list[str],
         error_msgs: list[str],
     ) -> None:
-        for old, new in self._renamed_buffers.items():
-            if prefix + old in state_dict:  # the old name holds the values that were used
-                state_dict[prefix + new] = state_dict.pop(prefix + old)
+        if "_support" in self.__dict__:
+            self._load_support(state_dict, prefix, error_msgs)
         super()._load_from_state_dict(
             state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
         )
+
+    def _load_support(self, state_dict: dict[str, Any], prefix: str, errors: list[str]) -> None:
+        """Rebuilds the support from the state dict's defining buffer, if it holds one."""
+        defining = "edges" if "edges" in self._support_buffers else "centers"
+        value = state_dict.get(prefix + defining)
+        if not isinstance(value, Tensor) or value.device.type == "meta":
+            return
+        kind = self._support.kind if defining == "edges" else "centers"
+        current = self._buffers[defining]
+        dtype = value.dtype if current is None else current.dtype
+        try:
+            support = Support(value.detach().to("cpu", dtype), kind)
+            self._set_support(support, dtype=dtype)
+        except (ValueError, TypeError) as e:
+            errors.append(f"cannot load {prefix}{defining} into {type(self).__name__}: {e}")
 
     def _apply(self, fn: Any, recurse: bool = True) -> Any:
         kept = {n: self._buffers[n] for n in self._support_buffers if n in self._buffers}

@@ -13,6 +13,7 @@ from torch import Tensor
 
 from benchmarks._common import cpu_peak_bytes
 from hlgauss_torch import native
+from hlgauss_torch.native import _ops as kernels
 
 #: skips a module when the kernels did not load (unless CI requires them)
 requires_kernels = pytest.mark.skipif(
@@ -69,7 +70,7 @@ def row_target_ce(
 ) -> tuple[Tensor, Tensor, int]:
     """The row-target kernel's output, the logits' gradient (of the sum) and the NaN count."""
     x = logits.clone().requires_grad_()
-    out, nans = native.row_target_cross_entropy(
+    out, nans = kernels.row_target_cross_entropy(
         x, y, kind, support, uniform, rows, 1.0, per_row, **target
     )
     (grad,) = torch.autograd.grad(out.sum(), x)

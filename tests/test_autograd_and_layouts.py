@@ -19,15 +19,22 @@ from torch import Tensor
 from benchmarks._common import cpu_peak_bytes
 from hlgauss_torch import C51Loss, HLGaussLoss, TwoHotLoss, native
 from hlgauss_torch import functional as F
+from hlgauss_torch._backend import THRESHOLDS
 
 pytestmark = pytest.mark.usefixtures("loss_backend")
 
 K = 51
 # rows of K = 51 logits on both sides of NATIVE_MIN_LOGITS (16K) and DENSE_MAX_LOGITS (64K)
-BELOW_NATIVE, ABOVE_NATIVE = (F.NATIVE_MIN_LOGITS - 1) // K, F.NATIVE_MIN_LOGITS // K + 1
-BELOW_DENSE, ABOVE_DENSE = F.DENSE_MAX_LOGITS // K, F.DENSE_MAX_LOGITS // K + 1
+BELOW_NATIVE, ABOVE_NATIVE = (
+    (THRESHOLDS["NATIVE_MIN_LOGITS"] - 1) // K,
+    THRESHOLDS["NATIVE_MIN_LOGITS"] // K + 1,
+)
+BELOW_DENSE, ABOVE_DENSE = (
+    THRESHOLDS["DENSE_MAX_LOGITS"] // K,
+    THRESHOLDS["DENSE_MAX_LOGITS"] // K + 1,
+)
 ROWS = (8, BELOW_NATIVE, ABOVE_NATIVE, BELOW_DENSE, ABOVE_DENSE)
-ABOVE_ROW_MAX = F.NATIVE_ROW_MAX_LOGITS // K + 1  # HL-Gauss's native window-edges path
+ABOVE_ROW_MAX = THRESHOLDS["NATIVE_ROW_MAX_LOGITS"] // K + 1  # HL-Gauss's native window-edges path
 KINDS = ("hl_gauss", "two_hot", "c51")
 
 
@@ -234,7 +241,9 @@ def _trace(f: Callable[..., Tensor], *example: Tensor) -> Any:
         return torch.jit.trace(f, example, check_trace=False)
 
 
-@pytest.mark.parametrize("rows", [8, F.NATIVE_EXPECTED_MIN_LOGITS // K + 1, ABOVE_NATIVE])
+@pytest.mark.parametrize(
+    "rows", [8, THRESHOLDS["NATIVE_EXPECTED_MIN_LOGITS"] // K + 1, ABOVE_NATIVE]
+)
 def test_traced_readouts_and_losses_match_eager(rows: int) -> None:
     """Traced on one input and run on another: nothing of the trace's own values is kept."""
     g = torch.Generator().manual_seed(5)
@@ -246,7 +255,7 @@ def test_traced_readouts_and_losses_match_eager(rows: int) -> None:
     fns: dict[str, Callable[[Tensor], Tensor]] = {
         "value": lambda t: hl.value_from_logits(t),
         "transform_from_probs": lambda t: hl.transform_from_probs(t.softmax(-1)),
-        "expected_value": lambda t: F.expected_value(t, hl.centers),
+        "expected_value": lambda t: F.value_from_logits(t, hl.centers),
         "entropy": F.categorical_entropy,
         "hl_gauss": lambda t: hl(t, y),
         "two_hot": lambda t: th(t, y),

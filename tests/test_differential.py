@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import importlib
 import math
 import random
 import warnings
@@ -33,6 +34,20 @@ from torch import Tensor
 from hlgauss_torch import C51Loss, HLGaussLoss, TwoHotLoss, native
 from hlgauss_torch import functional as F
 from hlgauss_torch._backend import THRESHOLDS, force
+from hlgauss_torch._validation import window_size
+from hlgauss_torch.native import _abi, _threads
+
+backend_module = importlib.import_module("hlgauss_torch._backend")
+
+#: every size at which a call changes implementation or thread count: the backend's table,
+#: the kernels' thread grains (a second OpenMP thread joins at twice the grain) and the
+#: widest HL-Gauss window built inside a row
+SIZES = {
+    **THRESHOLDS,
+    "OPENMP_GRAIN_LOGITS": 2 * _threads.OPENMP_GRAIN_LOGITS,
+    "PTHREAD_MIN_LOGITS": _threads.PTHREAD_MIN_LOGITS,
+    "MAX_ROW_WINDOW": _abi.MAX_ROW_WINDOW,
+}
 
 SEED = 20261217
 LO, HI = -5.0, 5.0
@@ -124,7 +139,8 @@ def _window(case: Case) -> int:
     """The HL-Gauss row window of the case's module (0 for other families)."""
     if case.family != "hl_gauss":
         return 0
-    return int(_module(case)._window)
+    module = _module(case)
+    return window_size(module.sigma, module.support.min_width, module.num_bins)
 
 
 def _module(case: Case) -> Any:
@@ -140,8 +156,8 @@ def _module(case: Case) -> Any:
             validate_args=case.validate,
         )
     if case.family == "two_hot":
-        return TwoHotLoss(LO, HI, k, case.reduction, validate_args=case.validate)  # type: ignore[arg-type]
-    return C51Loss(LO, HI, k, case.reduction)  # type: ignore[arg-type]
+        return TwoHotLoss(LO, HI, k, reduction=case.reduction, validate_args=case.validate)  # type: ignore[arg-type]
+    return C51Loss(LO, HI, k, reduction=case.reduction)  # type: ignore[arg-type]
 
 
 # --------------------------------------------------------------------------------------------
@@ -203,7 +219,7 @@ def _draw(
 def _threshold_cases(rng: random.Random, repeats: int) -> list[Case]:
     cases = []
     for name, users in THRESHOLD_USERS.items():
-        t = THRESHOLDS[name]
+        t = SIZES[name]
         for family, backend, out_of_range, threads in users:
             for _ in range(repeats):
                 if name == "MAX_ROW_WINDOW":  # window 2 ceil(6 sigma / w) + 1: 255 and 257 bins
@@ -708,10 +724,10 @@ def test_matches_the_float64_reference_at_the_large_budget(slow_case: Case) -> N
 
 
 def test_every_backend_threshold_is_crossed() -> None:
-    table = THRESHOLDS
+    table = SIZES
     constants = {
         name
-        for module in (F, native)
+        for module in (F, native, backend_module, _threads, _abi)
         for name, value in vars(module).items()
         if name.isupper() and isinstance(value, int) and name.endswith(("_LOGITS", "_WINDOW"))
     }

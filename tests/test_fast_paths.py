@@ -10,7 +10,7 @@ import pytest
 import torch
 from _reference import hl_gauss_ref, two_hot_ref
 
-from hlgauss_torch import HLGaussLoss, TwoHotLoss, _backend, functional
+from hlgauss_torch import HLGaussLoss, TwoHotLoss, _backend
 from hlgauss_torch.support import transformed_edges
 from hlgauss_torch.transforms import SymlogTransform
 
@@ -141,9 +141,16 @@ def test_nan_target_without_validation_is_nan_not_garbage(path: str) -> None:
         assert torch.isnan(out)
 
 
-def test_dispatch_threshold_default() -> None:
-    # Both paths are exercised above; the default switches on the number of logits only.
-    assert functional.DENSE_MAX_LOGITS == 64 * 1024
+def test_setting_a_threshold_takes_effect_on_the_next_call() -> None:
+    # the one table of sizes: a value set there is the one the next call's choice reads
+    saved = dict(_backend.THRESHOLDS)
+    try:
+        for size in (0, 1 << 40):
+            _backend.THRESHOLDS["DENSE_MAX_LOGITS"] = size
+            path = _backend.pick("two_hot", "meta", torch.float32, 4096)
+            assert path == (_backend.WINDOW if size == 0 else _backend.DENSE), (size, path)
+    finally:
+        _backend.THRESHOLDS.update(saved)
 
 
 @_backend.force("window")

@@ -9,15 +9,17 @@ import torch
 import torch.autograd.forward_ad as fwAD
 
 from hlgauss_torch import C51Loss, HLGaussLoss, TwoHotLoss, native
-from hlgauss_torch import functional as F
-from hlgauss_torch._backend import native_usable
+from hlgauss_torch._backend import THRESHOLDS, native_usable
+from hlgauss_torch.native import _loader
 
 pytestmark = pytest.mark.usefixtures("loss_backend")  # native and pure-PyTorch paths
 
 K = 51
 
 
-@pytest.mark.parametrize("rows", [64, 2 * F.DENSE_MAX_LOGITS // K], ids=["dense", "window"])
+@pytest.mark.parametrize(
+    "rows", [64, 2 * THRESHOLDS["DENSE_MAX_LOGITS"] // K], ids=["dense", "window"]
+)
 @pytest.mark.parametrize("cls", [HLGaussLoss, TwoHotLoss, C51Loss])
 @pytest.mark.parametrize("reduction", ["mean", "none"])
 def test_forward_mode_tangent_matches_reverse_mode(cls: type, rows: int, reduction: str) -> None:
@@ -58,4 +60,4 @@ def test_readout_forward_mode_tangent() -> None:
 def test_native_path_is_left_inside_a_dual_level_only() -> None:
     with fwAD.dual_level():
         assert not native_usable("cpu", torch.float32)
-    assert native_usable("cpu", torch.float32) == (native.available() and native.enabled())
+    assert native_usable("cpu", torch.float32) == (native.available() and _loader.enabled())

@@ -167,6 +167,7 @@ def test_starting_value_errors() -> None:
 
 
 def test_a_bias_on_the_meta_device_is_left_for_later() -> None:
+    centers = torch.linspace(0.0, 1.0, 5)  # values to validate; the head's buffers go to meta
     with torch.device("meta"):
-        head = CategoricalHead(4, torch.linspace(0.0, 1.0, 5), init_value=0.5)
+        head = CategoricalHead(4, centers, init_value=0.5)
     assert head.linear.bias is not None and head.linear.bias.device.type == "meta"

@@ -12,7 +12,7 @@ from _reference import cross_entropy_ref, hl_gauss_ref, softmax_ref
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hlgauss_torch import HLGaussLoss, _cross_entropy, padded_range
+from hlgauss_torch import HLGaussLoss, _backend, padded_range
 from hlgauss_torch import functional as F
 
 pytestmark = pytest.mark.usefixtures("loss_backend")  # native and pure-PyTorch paths
@@ -233,9 +233,8 @@ def test_window_gives_the_dense_loss() -> None:
     p = F.hl_gauss_probs(target, edges, sigma)
     dense = -(p * torch.log_softmax(logits, -1)).sum(-1)
     torch.testing.assert_close(sparse, dense, rtol=1e-6, atol=1e-5)
-    full = _cross_entropy.hl_gauss_loss(
-        logits, target, edges, sigma, "none", None, None, "clip", "raise", True, window=1000
-    )
+    with _backend.force("dense"):
+        full = F.hl_gauss_loss(logits, target, edges, sigma, reduction="none")
     torch.testing.assert_close(sparse, full, rtol=1e-6, atol=1e-5)
 
 

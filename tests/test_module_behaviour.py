@@ -332,9 +332,9 @@ def test_diagnostics_are_tensors() -> None:
 
 
 @pytest.mark.parametrize("kind", ["range", "custom"])
-def test_load_state_dict_of_another_support_refreshes_the_cache(kind: str) -> None:
-    # Loading a loss built on another support (same K) must not keep the old window, sigma or
-    # uniform spacing: the loaded module must compute exactly what the saved one did.
+def test_load_state_dict_of_another_support_rebuilds_it(kind: str) -> None:
+    # Loading a loss built on another support (same K) must not keep the old sigma or support:
+    # the loaded module must compute exactly what the saved one did.
     if kind == "range":
         saved = HLGaussLoss(0.0, 100.0, K, sigma=9.0)
     else:
@@ -342,8 +342,7 @@ def test_load_state_dict_of_another_support_refreshes_the_cache(kind: str) -> No
         saved = HLGaussLoss(edges=edges, sigma=0.2)
     fresh = HLGaussLoss(-5.0, 5.0, K)
     fresh.load_state_dict(saved.state_dict())
-    assert fresh.sigma == saved.sigma and fresh._window == saved._window
-    assert fresh._uniform == saved._uniform
+    assert fresh.sigma == saved.sigma and fresh.support == saved.support
     logits = torch.randn(6, K)
     target = torch.tensor([-6.0, -1.0, 0.3, 3.0, 42.0, 150.0])
     torch.testing.assert_close(fresh(logits, target), saved(logits, target), rtol=0, atol=0)

@@ -1,5 +1,6 @@
-"""Module state of the losses: argument checks, derived numbers that follow the support,
-state dicts of the wrong kind, meta-device construction, and NumPy scalars as arguments."""
+"""Module state of the losses: argument checks, an assigned support that everything derived
+follows, state dicts of the wrong kind or another size, meta-device construction, and NumPy
+scalars as arguments."""
 
 from __future__ import annotations
 
@@ -11,7 +12,14 @@ import numpy as np
 import pytest
 import torch
 
-from hlgauss_torch import C51Loss, CategoricalProjection, HLGaussLoss, TwoHotLoss
+from hlgauss_torch import (
+    C51Loss,
+    CategoricalHead,
+    CategoricalProjection,
+    HLGaussLoss,
+    Support,
+    TwoHotLoss,
+)
 from hlgauss_torch.support import SIGMA_MIN_RATIO, check_range, uniform_edges
 
 pytestmark = pytest.mark.usefixtures("loss_backend")  # native and pure-PyTorch paths
@@ -92,28 +100,67 @@ def test_custom_edges_check_sigma_against_the_smallest_bin() -> None:
 
 
 @pytest.mark.parametrize("kind", ["hl_gauss", "two_hot"])
-def test_support_edited_in_place_is_used_as_edited(kind: str) -> None:
-    # a cached window or uniform spacing left from the old support gave NaN on the native path
+def test_assigned_support_is_used_with_everything_derived(kind: str) -> None:
+    # a window or uniform spacing left from the old support gave NaN on the native path
     if kind == "hl_gauss":
-        edited, fresh = HLGaussLoss(-5.0, 5.0, K, sigma=0.3), HLGaussLoss(-10.0, 10.0, K, sigma=0.3)
+        loss_fn, fresh = (
+            HLGaussLoss(-5.0, 5.0, K, sigma=0.3),
+            HLGaussLoss(-10.0, 10.0, K, sigma=0.3),
+        )
     else:
-        edited, fresh = TwoHotLoss(-5.0, 5.0, K), TwoHotLoss(-10.0, 10.0, K)
+        loss_fn, fresh = TwoHotLoss(-5.0, 5.0, K), TwoHotLoss(-10.0, 10.0, K)
     logits, target = _inputs()
-    edited(logits, target)  # the cache is built
-    bins = edited.edges if kind == "hl_gauss" else edited.centers
-    bins.mul_(2.0)
-    torch.testing.assert_close(edited(logits, target), fresh(logits, target))
-    torch.testing.assert_close(edited.centers, fresh.centers)
-    torch.testing.assert_close(edited.value_from_logits(logits), fresh.value_from_logits(logits))
-    assert (edited.min_value, edited.max_value) == (-10.0, 10.0)
-    # a non-uniform edit leaves the arithmetic (uniform) lookup
-    with torch.no_grad():
-        bins[-1] += 30.0
-    custom = copy.deepcopy(bins)
-    ref = HLGaussLoss(edges=custom, sigma=0.3) if kind == "hl_gauss" else TwoHotLoss(centers=custom)
-    out = edited(logits, target)
-    assert edited._uniform is None and torch.isfinite(out)
+    loss_fn(logits, target)
+    loss_fn.support = fresh.support
+    torch.testing.assert_close(loss_fn(logits, target), fresh(logits, target))
+    torch.testing.assert_close(loss_fn.centers, fresh.centers)
+    torch.testing.assert_close(loss_fn.value_from_logits(logits), fresh.value_from_logits(logits))
+    assert (loss_fn.min_value, loss_fn.max_value) == (-10.0, 10.0)
+    # a non-uniform support leaves the arithmetic (uniform) lookup
+    values = fresh.support.values
+    values[-1] += 30.0
+    custom = Support(values, fresh.support.kind)
+    loss_fn.support = custom
+    ref = HLGaussLoss(edges=values, sigma=0.3) if kind == "hl_gauss" else TwoHotLoss(centers=values)
+    out = loss_fn(logits, target)
+    assert not loss_fn.support.is_uniform and torch.isfinite(out)
     torch.testing.assert_close(out, ref(logits, target))
+
+
+def test_support_of_another_number_of_bins_is_used() -> None:
+    loss_fn = HLGaussLoss(-5.0, 5.0, K, sigma=0.3)
+    loss_fn.support = loss_fn.support.grow(below=2, above=3)
+    ref = HLGaussLoss(-5.0 - 2 * WIDTH, 5.0 + 3 * WIDTH, K + 5, sigma=0.3)
+    assert loss_fn.num_bins == K + 5 and loss_fn.edges.shape == (K + 6,)
+    logits, target = torch.randn(16, K + 5), torch.randn(16) * 6
+    torch.testing.assert_close(loss_fn(logits, target), ref(logits, target))
+    torch.testing.assert_close(loss_fn.centers, ref.centers)
+
+
+def test_assigned_support_keeps_the_device_and_dtype() -> None:
+    loss_fn = TwoHotLoss(-5.0, 5.0, K).double().to("meta")
+    loss_fn.support = Support.uniform(0.0, 1.0, 3, kind="centers")
+    assert loss_fn.centers.device.type == "meta" and loss_fn.centers.dtype == torch.float64
+
+
+def test_support_of_the_wrong_kind_or_type_is_refused() -> None:
+    loss_fn = HLGaussLoss(-5.0, 5.0, K)
+    with pytest.raises(ValueError, match="HLGaussLoss needs a support of bin edges"):
+        loss_fn.support = Support.uniform(-5.0, 5.0, K, kind="centers")
+    with pytest.raises(ValueError, match="TwoHotLoss needs a support of bin centres"):
+        TwoHotLoss(-5.0, 5.0, K).support = loss_fn.support
+    with pytest.raises(TypeError, match=r"must be a hlgauss_torch\.Support"):
+        loss_fn.support = torch.linspace(0.0, 1.0, 5)  # type: ignore[assignment]
+    with pytest.raises(ValueError, match="too small for bins"):  # sigma stays in value units
+        HLGaussLoss(-5.0, 5.0, K, sigma=1e-3).support = Support.uniform(-1e7, 1e7, K)
+    assert loss_fn.num_bins == K
+
+
+def test_derived_centres_cannot_be_assigned_apart_from_the_edges() -> None:
+    loss_fn = HLGaussLoss(-5.0, 5.0, K)
+    loss_fn.centers = loss_fn.centers.clone()  # the centres the edges imply: accepted
+    with pytest.raises(AttributeError, match="derived from its edges"):
+        loss_fn.centers = loss_fn.centers + 1.0
 
 
 def test_support_replaced_by_assignment_is_used() -> None:
@@ -126,21 +173,21 @@ def test_support_replaced_by_assignment_is_used() -> None:
     torch.testing.assert_close(loss_fn.transform_to_probs(target), ref.transform_to_probs(target))
 
 
-def test_support_edited_into_an_invalid_one_raises() -> None:
+def test_invalid_support_assigned_through_its_buffer_raises() -> None:
     loss_fn = TwoHotLoss(-5.0, 5.0, K)
-    with torch.no_grad():
-        loss_fn.centers[3] = math.nan
-    with pytest.raises(ValueError, match="centers must be finite and strictly increasing"):
-        loss_fn(*_inputs())
+    bad = loss_fn.centers.clone()
+    bad[3] = math.nan
+    with pytest.raises(ValueError, match="centers must be finite"):
+        loss_fn.centers = bad
+    assert torch.isfinite(loss_fn.centers).all()
 
 
-def test_device_moves_and_casts_keep_the_cache_without_reading_values() -> None:
+def test_device_moves_and_casts_keep_the_support_without_reading_values() -> None:
     loss_fn = HLGaussLoss(-5.0, 5.0, K)
-    window, uniform = loss_fn._window, loss_fn._uniform
-    on_meta = copy.deepcopy(loss_fn).to("meta")  # no values to read: the numbers must carry
-    assert (on_meta._window, on_meta._uniform) == (window, uniform)
+    on_meta = copy.deepcopy(loss_fn).to("meta")  # no values to read: the support carries
+    assert on_meta.support == loss_fn.support and on_meta.support.is_uniform
     wide = copy.deepcopy(loss_fn).double()
-    assert (wide._window, wide._uniform) == (window, uniform)
+    assert wide.support == loss_fn.support and wide.edges.dtype == torch.float64
 
 
 # ------------------------------------------------------------------------------------------
@@ -149,40 +196,45 @@ def test_device_moves_and_casts_keep_the_cache_without_reading_values() -> None:
 
 
 def test_two_hot_state_dict_into_hl_gauss_names_the_mismatch() -> None:
-    with pytest.raises(RuntimeError, match=r"saved by TwoHotLoss .* not by HLGaussLoss"):
+    with pytest.raises(RuntimeError, match=r'Missing key\(s\) in state_dict: "edges"'):
         HLGaussLoss(-5.0, 5.0, K).load_state_dict(TwoHotLoss(-5.0, 5.0, K + 1).state_dict())
-    with pytest.raises(RuntimeError, match=r"saved by HLGaussLoss .* not by TwoHotLoss"):
+    with pytest.raises(RuntimeError, match=r'Unexpected key\(s\) in state_dict: .*"edges"'):
         TwoHotLoss(-5.0, 5.0, K + 1).load_state_dict(HLGaussLoss(-5.0, 5.0, K).state_dict())
 
 
-def test_state_dict_saved_without_the_kind_still_loads() -> None:
-    saved = HLGaussLoss(0.0, 100.0, K, sigma=9.0).state_dict()
-    saved["_extra_state"] = {"sigma": 9.0, "uniform": True}  # as older versions wrote it
+def test_state_dict_with_another_number_of_bins_rebuilds_the_support() -> None:
+    saved = HLGaussLoss(0.0, 100.0, K + 4, sigma=9.0)
     fresh = HLGaussLoss(-5.0, 5.0, K)
-    fresh.load_state_dict(saved)
-    assert fresh.sigma == 9.0 and fresh._uniform == (0.0, 100.0 / K)
-    two_hot = TwoHotLoss(-5.0, 5.0, K)
-    state = two_hot.state_dict()
-    state["_extra_state"] = {"uniform": True}
-    two_hot.load_state_dict(state)
+    fresh.load_state_dict(saved.state_dict())
+    assert fresh.support == saved.support and fresh.sigma == 9.0
+    logits, target = torch.randn(8, K + 4), torch.rand(8) * 120
+    torch.testing.assert_close(fresh(logits, target), saved(logits, target), rtol=0, atol=0)
+    head = CategoricalHead(3, Support.uniform(0.0, 1.0, 5, kind="centers"))
+    head.load_state_dict(CategoricalHead(3, torch.linspace(-1.0, 1.0, 5)).state_dict())
+    torch.testing.assert_close(head.support.centers, torch.linspace(-1.0, 1.0, 5))
 
 
-def test_non_strict_load_without_extra_state_keeps_sigma_and_reports_it_missing() -> None:
+def test_state_dict_with_an_invalid_support_is_refused() -> None:
+    state = TwoHotLoss(-5.0, 5.0, K).state_dict()
+    state["centers"] = state["centers"].flip(0)
+    loss_fn = TwoHotLoss(-5.0, 5.0, K)
+    with pytest.raises(RuntimeError, match=r"cannot load centers into TwoHotLoss: .*increasing"):
+        loss_fn.load_state_dict(state)
+    assert loss_fn.support == TwoHotLoss(-5.0, 5.0, K).support
+
+
+def test_non_strict_load_without_extra_state_keeps_sigma() -> None:
     saved = HLGaussLoss(0.0, 100.0, K, sigma=9.0).state_dict()
     del saved["_extra_state"]
     fresh = HLGaussLoss(-5.0, 5.0, K, sigma=0.3)
-    result = fresh.load_state_dict(saved, strict=False)
-    assert result.missing_keys == ["_extra_state"]
+    fresh.load_state_dict(saved, strict=False)
     # sigma is kept in value units; everything derived from the support follows the new one
     ref = HLGaussLoss(0.0, 100.0, K, sigma=0.3)
-    assert fresh.sigma == 0.3 and fresh._window == ref._window
+    assert fresh.sigma == 0.3 and fresh.support == ref.support
     logits, target = _inputs()
     torch.testing.assert_close(fresh(logits, target * 20), ref(logits, target * 20))
     with pytest.raises(RuntimeError, match="_extra_state"):
         HLGaussLoss(-5.0, 5.0, K).load_state_dict(saved)  # strict: refused, as PyTorch does
-    nested = torch.nn.Sequential(HLGaussLoss(-5.0, 5.0, K))
-    result = nested.load_state_dict({f"0.{k}": v for k, v in saved.items()}, strict=False)
-    assert result.missing_keys == ["0._extra_state"]
     # a loss without extra state reports only its buffers
     result = C51Loss(0.0, 1.0, K).load_state_dict({}, strict=False)
     assert result.missing_keys == ["centers"]

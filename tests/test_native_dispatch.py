@@ -13,6 +13,8 @@ from torch import Tensor
 
 from hlgauss_torch import HLGaussLoss, TwoHotLoss, _backend, native
 from hlgauss_torch import functional as F
+from hlgauss_torch._backend import THRESHOLDS
+from hlgauss_torch.native import _ops as kernels
 
 pytestmark = requires_kernels
 
@@ -47,16 +49,16 @@ def test_functional_losses_take_the_kernel_path_for_their_size(
     calls: list[str] = []
     names = ("cross_entropy", "probs_cross_entropy", "hl_gauss_cross_entropy")
     for name in (*names, "row_target_cross_entropy"):
-        original = getattr(native, name)
+        original = getattr(kernels, name)
 
         def spy(*args: object, _f: object = original, _n: str = name, **kw: object) -> object:
             calls.append(_n)
             return _f(*args, **kw)  # type: ignore[operator]
 
-        monkeypatch.setattr(native, name, spy)
+        monkeypatch.setattr(kernels, name, spy)
     edges = torch.linspace(-1.0, 1.0, 12)
-    small, large = torch.zeros(4, 11), torch.zeros(F.NATIVE_MIN_LOGITS // 11 + 1, 11)
-    huge = torch.zeros(F.NATIVE_ROW_MAX_LOGITS // 11 + 1, 11)
+    small, large = torch.zeros(4, 11), torch.zeros(THRESHOLDS["NATIVE_MIN_LOGITS"] // 11 + 1, 11)
+    huge = torch.zeros(THRESHOLDS["NATIVE_ROW_MAX_LOGITS"] // 11 + 1, 11)
     for logits in (small, large, huge):
         y = torch.zeros(logits.shape[0])
         F.hl_gauss_loss(logits, y, edges, sigma=0.1)
@@ -75,32 +77,32 @@ def test_expected_value_takes_the_kernel_only_without_a_gradient(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     calls = {"n": 0}
-    original = native.expected_value
+    original = kernels.softmax_expectation
 
     def spy(logits: Tensor, centers: Tensor) -> Tensor:
         calls["n"] += 1
         return original(logits, centers)
 
-    monkeypatch.setattr(native, "expected_value", spy)
+    monkeypatch.setattr(kernels, "softmax_expectation", spy)
     centers = torch.linspace(0.0, 100.0, 51)
     big = torch.randn(64, 2, 51)  # from NATIVE_EXPECTED_MIN_LOGITS
-    assert big.numel() >= F.NATIVE_EXPECTED_MIN_LOGITS
-    got = F.expected_value(big, centers)
+    assert big.numel() >= THRESHOLDS["NATIVE_EXPECTED_MIN_LOGITS"]
+    got = F.value_from_logits(big, centers)
     assert calls["n"] == 1 and got.shape == (64, 2)
     torch.testing.assert_close(got.double(), ref_expected_value(big, centers), rtol=0, atol=2e-4)
-    F.expected_value(big.to(torch.bfloat16), centers)  # computed in float32, natively
+    F.value_from_logits(big.to(torch.bfloat16), centers)  # computed in float32, natively
     assert calls["n"] == 2
-    F.expected_value(torch.randn(1, 2, 51), centers)  # small: softmax and matmul
+    F.value_from_logits(torch.randn(1, 2, 51), centers)  # small: softmax and matmul
     assert calls["n"] == 2
     leaf = big.clone().requires_grad_()
-    value = F.expected_value(leaf, centers)  # a gradient is needed: the autograd path
+    value = F.value_from_logits(leaf, centers)  # a gradient is needed: the autograd path
     assert calls["n"] == 2 and value.requires_grad
     (grad,) = torch.autograd.grad(value.sum(), leaf)
     x64 = big.double().requires_grad_()
     (ref_grad,) = torch.autograd.grad(ref_expected_value(x64, centers).sum(), x64)
     torch.testing.assert_close(grad.double(), ref_grad, rtol=1e-5, atol=1e-6)
     with torch.no_grad():
-        F.expected_value(leaf, centers)
+        F.value_from_logits(leaf, centers)
     assert calls["n"] == 3
 
 
@@ -151,7 +153,7 @@ def test_upstream_gradients_and_reuse_of_the_forward_gradient(reduction: str, pa
     # "native_edges": HL-Gauss's large-batch path, window edges, then torch's erf
     with _backend.force("native_edges" if path == "window_edges" else "default"):
         loss = HLGaussLoss(-5.0, 5.0, 51, reduction=reduction)
-        n = F.NATIVE_MIN_LOGITS // 51 + 3
+        n = THRESHOLDS["NATIVE_MIN_LOGITS"] // 51 + 3
         g = torch.Generator().manual_seed(1)
         logits = torch.randn(n, 51, generator=g)
         y = 4 * torch.randn(n, generator=g)

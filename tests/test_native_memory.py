@@ -13,6 +13,7 @@ from _native_reference import (
 
 from hlgauss_torch import HLGaussLoss, TwoHotLoss
 from hlgauss_torch import functional as F
+from hlgauss_torch._backend import THRESHOLDS
 
 pytestmark = requires_kernels
 
@@ -37,7 +38,7 @@ def test_peak_memory_is_the_gradient_and_little_more(make: Any, shape: tuple[int
 def test_peak_memory_of_a_probability_target_from_the_native_threshold() -> None:
     # from NATIVE_MIN_LOGITS the given probabilities are read as they are (no scaled copy);
     # below it PyTorch's log_softmax autograd is faster and keeps its log-probabilities
-    n = F.NATIVE_MIN_LOGITS // 51 + 1
+    n = THRESHOLDS["NATIVE_MIN_LOGITS"] // 51 + 1
     logits = torch.randn(n, 51, requires_grad=True)
     p = torch.softmax(torch.randn(n, 51), -1)
 

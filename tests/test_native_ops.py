@@ -24,10 +24,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from torch import Tensor
 
-from hlgauss_torch import HLGaussLoss, _backend, _targets, native
+from hlgauss_torch import HLGaussLoss, _backend, _targets
 from hlgauss_torch import functional as F
 from hlgauss_torch._validation import window_size
 from hlgauss_torch.native import _abi, _loader
+from hlgauss_torch.native import _ops as kernels
 
 pytestmark = requires_kernels
 
@@ -54,7 +55,7 @@ def test_cross_entropy_kernel_matches_float64_reference(
     k = min(window, num_bins)
     logits, start, nw = make_inputs(n, num_bins, k, dtype, seed, scale)
     x = logits.clone().requires_grad_()
-    out = native.cross_entropy(x, start, nw, per_row)
+    out = kernels.cross_entropy(x, start, nw, per_row)
     assert out.dtype == dtype
     assert out.shape == ((n,) if per_row else ())
     gout = torch.randn(out.shape, dtype=dtype)
@@ -74,7 +75,7 @@ def test_cross_entropy_kernel_matches_float64_reference(
 def test_cross_entropy_kernel_passes_gradcheck(num_bins: int, k: int, per_row: bool) -> None:
     logits, start, nw = make_inputs(6, num_bins, k, torch.float64, seed=num_bins + k)
     x = logits.requires_grad_()
-    assert torch.autograd.gradcheck(lambda t: native.cross_entropy(t, start, nw, per_row), (x,))
+    assert torch.autograd.gradcheck(lambda t: kernels.cross_entropy(t, start, nw, per_row), (x,))
 
 
 def test_float32_exp_is_accurate_over_the_whole_range() -> None:
@@ -85,7 +86,7 @@ def test_float32_exp_is_accurate_over_the_whole_range() -> None:
     )
     nw = -torch.full((2, 101), 1.0 / 101)
     x = logits.clone().requires_grad_()
-    out = native.cross_entropy(x, None, nw, True)
+    out = kernels.cross_entropy(x, None, nw, True)
     (grad,) = torch.autograd.grad(out.sum(), x)
     x64 = logits.double().requires_grad_()
     ref = ref_cross_entropy(x64, None, nw, True)
@@ -108,7 +109,7 @@ def test_extreme_logits_behave_like_log_softmax() -> None:
     start = torch.tensor([2, 0, 0, 0, 0])
     nw = torch.full((5, 2), -0.5)
     x = logits.clone().requires_grad_()
-    out = native.cross_entropy(x, start, nw, True)
+    out = kernels.cross_entropy(x, start, nw, True)
     (grad,) = torch.autograd.grad(out.sum(), x)
     ref = ref_cross_entropy(logits, start, nw, True)
     torch.testing.assert_close(out.double(), ref, equal_nan=True)
@@ -134,7 +135,7 @@ def test_probability_targets_are_scaled_in_the_kernel(dtype: torch.dtype, factor
     }[factors]
     factor = r if factors == "rows" else torch.full((n,), scale, dtype=dtype)
     x = logits.clone().requires_grad_()
-    out = native.probs_cross_entropy(x, p, rows, scale, per_row)
+    out = kernels.probs_cross_entropy(x, p, rows, scale, per_row)
     (grad,) = torch.autograd.grad(out.sum(), x)
     ref_rows, ref_grad = ref_row_losses(logits, factor.unsqueeze(-1) * p)  # r_n CE_n per row
     ref = ref_rows if per_row else ref_rows.sum()
@@ -144,7 +145,7 @@ def test_probability_targets_are_scaled_in_the_kernel(dtype: torch.dtype, factor
     if dtype == torch.float64:
         x64 = logits.clone().requires_grad_()
         assert torch.autograd.gradcheck(
-            lambda t: native.probs_cross_entropy(t, p, rows, scale, per_row), (x64,)
+            lambda t: kernels.probs_cross_entropy(t, p, rows, scale, per_row), (x64,)
         )
 
 
@@ -257,7 +258,7 @@ def test_row_target_kernel_passes_gradcheck(kind: str, per_row: bool) -> None:
     rows = None if per_row else torch.rand(n, generator=g, dtype=torch.float64)
 
     def f(t: Tensor) -> Tensor:
-        out, _ = native.row_target_cross_entropy(
+        out, _ = kernels.row_target_cross_entropy(
             t, y, kind, support, (-2.0, spacing), rows, 1.0, per_row, sigma=0.3, window=9
         )
         return out
@@ -269,12 +270,12 @@ def test_row_target_kernel_refuses_windows_above_its_limit() -> None:
     edges = torch.linspace(-1.0, 1.0, 302)
     logits, y = torch.zeros(3, 301), torch.zeros(3)
     with pytest.raises(ValueError, match="MAX_ROW_WINDOW"):
-        native.row_target_cross_entropy(
+        kernels.row_target_cross_entropy(
             logits, y, "hl_gauss", edges, None, None, 1.0, False, sigma=0.5, window=301
         )
     # the loss itself takes the window-edges path for such windows, with the same result
     wide = HLGaussLoss(edges=edges, sigma=0.5)
-    assert wide._window > native.MAX_ROW_WINDOW
+    assert window_size(wide.sigma, wide.support.min_width, wide.num_bins) > _abi.MAX_ROW_WINDOW
     out = wide(logits, y)
     with _backend.force(native=False):
         ref = wide(logits, y)
@@ -320,7 +321,7 @@ def test_expected_value_kernel_matches_float64(
     g = torch.Generator().manual_seed(seed)
     logits = (scale * torch.randn(n, num_bins, generator=g)).to(dtype)
     centers = torch.linspace(-50.0, 150.0, num_bins, dtype=dtype)
-    got = native.expected_value(logits, centers)
+    got = kernels.softmax_expectation(logits, centers)
     assert got.shape == (n,) and got.dtype == dtype
     tol = 1e-12 if dtype == torch.float64 else 2e-6
     torch.testing.assert_close(
@@ -341,6 +342,6 @@ def test_expected_value_extreme_logits_behave_like_softmax() -> None:
     for num_bins in (3, 17):  # scalar rows and vector rows
         logits = torch.tensor(rows).repeat(1, (num_bins + 2) // 3)[:, :num_bins].contiguous()
         centers = torch.linspace(1.0, 3.0, num_bins)
-        got, ref = native.expected_value(logits, centers), ref_expected_value(logits, centers)
+        got, ref = kernels.softmax_expectation(logits, centers), ref_expected_value(logits, centers)
         assert torch.equal(got.isnan(), ref.isnan())
         torch.testing.assert_close(got[~got.isnan()].double(), ref[~ref.isnan()], atol=1e-6, rtol=0)

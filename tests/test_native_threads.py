@@ -17,6 +17,7 @@ from torch import Tensor
 
 from hlgauss_torch import HLGaussLoss, _backend, native
 from hlgauss_torch.native import _abi, _loader, _threads
+from hlgauss_torch.native import _ops as kernels
 
 pytestmark = requires_kernels
 
@@ -57,15 +58,16 @@ def test_a_forked_child_does_not_enter_the_parents_openmp_team() -> None:
     code = """
 import os, torch
 from hlgauss_torch import native
+from hlgauss_torch.native import _ops as kernels, _threads
 torch.set_num_threads(2)
-n = 3 * native.OPENMP_GRAIN_LOGITS // 51 + 1
+n = 3 * _threads.OPENMP_GRAIN_LOGITS // 51 + 1
 logits, nw = torch.randn(n, 51), torch.full((n, 51), -1.0 / 51)
 parent = native.info()["threads"]
-native.cross_entropy(logits, None, nw, False)  # the parent's team runs
+kernels.cross_entropy(logits, None, nw, False)  # the parent's team runs
 pid = os.fork()
 if pid == 0:
     ok = native.info()["threads"] == "pthreads"
-    native.cross_entropy(logits, None, nw, False)
+    kernels.cross_entropy(logits, None, nw, False)
     os._exit(0 if ok else 3)
 print(parent, os.waitpid(pid, 0)[1])
 """
@@ -79,7 +81,7 @@ def test_cross_entropy_is_the_same_on_one_and_three_threads(dtype: torch.dtype, 
     if mode == "openmp" and not torch.backends.openmp.is_available():
         pytest.skip("this torch build has no OpenMP runtime to share")
     # above the threshold with K = 51 in either mode
-    n = max(native.PTHREAD_MIN_LOGITS, 3 * native.OPENMP_GRAIN_LOGITS) // 50 + 7
+    n = max(_threads.PTHREAD_MIN_LOGITS, 3 * _threads.OPENMP_GRAIN_LOGITS) // 50 + 7
     logits, start, nw = make_inputs(n, 51, 11, dtype, seed=3)
     threads = torch.get_num_threads()
     results = []
@@ -88,7 +90,7 @@ def test_cross_entropy_is_the_same_on_one_and_three_threads(dtype: torch.dtype, 
             for t in (1, 3):
                 torch.set_num_threads(t)
                 x = logits.clone().requires_grad_()
-                out = native.cross_entropy(x, start, nw, False)
+                out = kernels.cross_entropy(x, start, nw, False)
                 (grad,) = torch.autograd.grad(out, x)
                 results.append((out, grad))
     finally:
@@ -160,10 +162,10 @@ def test_expected_value_is_the_same_on_one_and_three_threads(dtype: torch.dtype)
     previous = torch.get_num_threads()
     try:
         torch.set_num_threads(1)
-        one = native.expected_value(logits, centers)
+        one = kernels.softmax_expectation(logits, centers)
         torch.set_num_threads(3)
         assert _threads.threads(logits.numel()) > 1 or native.info()["threads"] != "openmp"
-        three = native.expected_value(logits, centers)
+        three = kernels.softmax_expectation(logits, centers)
     finally:
         torch.set_num_threads(previous)
     assert torch.equal(one, three)

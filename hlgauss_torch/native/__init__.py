@@ -26,14 +26,15 @@ Results agree with the pure-PyTorch path to float32 rounding (the test suite run
 tests on both paths against the same float64 references). The kernels are compiled at install
 time (``hatch_build.py``, once per x86-64 level) and loaded with ``ctypes`` (``_loader.py``;
 the entry points' C signatures and the ABI version are in ``_abi.py``, the threads in
-``_threads.py``, the calls and autograd Functions in ``_ops.py``); when they are missing (no
+``_threads.py``, the calls and autograd Functions in ``_ops.py``, which only
+``hlgauss_torch._cross_entropy`` calls); when they are missing (no
 C compiler at install, an unsupported platform) or disabled with the environment variable
 ``HLGAUSS_NATIVE=0`` or :func:`set_enabled`, every loss uses the pure-PyTorch path.
 They are never used on other devices, for other dtypes, under ``torch.compile``, while
 ``torch.jit.trace`` records or under ``torch.func`` transforms. Rows are split over threads
-only from :data:`OPENMP_GRAIN_LOGITS` logits per thread, on torch's own OpenMP threads (or,
+only from ``OPENMP_GRAIN_LOGITS`` logits per thread, on torch's own OpenMP threads (or,
 without a shared OpenMP runtime, with ``HLGAUSS_NATIVE_OPENMP=0`` or in a forked child, from
-:data:`PTHREAD_MIN_LOGITS` logits on threads started per call). :func:`info` says which path
+``PTHREAD_MIN_LOGITS`` logits on threads started per call). :func:`info` says which path
 is active and why.
 
 Nothing is loaded at import: the first call that could use the kernels (or :func:`available`,
@@ -54,32 +55,6 @@ Examples:
 
 from __future__ import annotations
 
-from ._abi import MAX_ROW_WINDOW
-from ._loader import active, available, enabled, info, ready, set_enabled
-from ._ops import (
-    categorical_projection,
-    cross_entropy,
-    expected_value,
-    hl_gauss_cross_entropy,
-    probs_cross_entropy,
-    row_target_cross_entropy,
-)
-from ._threads import OPENMP_GRAIN_LOGITS, PTHREAD_MIN_LOGITS
+from ._loader import available, info, set_enabled
 
-__all__ = [
-    "MAX_ROW_WINDOW",
-    "OPENMP_GRAIN_LOGITS",
-    "PTHREAD_MIN_LOGITS",
-    "active",
-    "available",
-    "categorical_projection",
-    "cross_entropy",
-    "enabled",
-    "expected_value",
-    "hl_gauss_cross_entropy",
-    "info",
-    "probs_cross_entropy",
-    "ready",
-    "row_target_cross_entropy",
-    "set_enabled",
-]
+__all__ = ["available", "info", "set_enabled"]

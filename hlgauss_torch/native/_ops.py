@@ -7,13 +7,13 @@ Every function here expects CPU float32/float64 tensors of the compute dtype and
 from __future__ import annotations
 
 import ctypes
+import math
 from typing import Any
 
 import torch
 from torch import Tensor
 
 from .._autograd import may_overwrite_saved, needs_graph
-from .._targets import INV_SQRT2
 from ._abi import (
     MAX_ROW_WINDOW,
     TARGET_ERF,
@@ -25,13 +25,15 @@ from ._abi import (
 from ._loader import KERNELS
 from ._threads import ROW_TARGET_GRAIN, TARGET_GRAIN, threads
 
+_INV_SQRT2 = 1.0 / math.sqrt(2.0)  # Phi(x) = (1 + erf(x / sqrt 2)) / 2
+
 __all__ = [
-    "categorical_projection",
+    "c51_project",
     "cross_entropy",
-    "expected_value",
     "hl_gauss_cross_entropy",
     "probs_cross_entropy",
     "row_target_cross_entropy",
+    "softmax_expectation",
 ]
 
 
@@ -370,7 +372,7 @@ def hl_gauss_cross_entropy(
         e.data_ptr(),
         num_bins,
         window,
-        INV_SQRT2 / sigma,
+        _INV_SQRT2 / sigma,
         int(uniform is not None),
         lo,
         inv_width,
@@ -410,7 +412,7 @@ def row_target_cross_entropy(
     dtype = logits.dtype
     y, z, rows, lo, inv_width = _target_inputs(target, support, uniform, rows, dtype)
     if kind == "hl_gauss":
-        window, c, code = min(window, logits.shape[1]), INV_SQRT2 / sigma, TARGET_GAUSS
+        window, c, code = min(window, logits.shape[1]), _INV_SQRT2 / sigma, TARGET_GAUSS
         if window > MAX_ROW_WINDOW:
             raise ValueError(
                 f"window={window} bins per row exceeds MAX_ROW_WINDOW={MAX_ROW_WINDOW}; use "
@@ -429,8 +431,8 @@ def row_target_cross_entropy(
     return out, spec.nans
 
 
-def categorical_projection(
-    q: Tensor, rewards: Tensor, discounts: Tensor, dones: Tensor, locations: Tensor
+def c51_project(
+    q: Tensor, rewards: Tensor, discounts: Tensor, dones: Tensor, centers: Tensor
 ) -> Tensor:
     """C51's projection in C (paper eq. 3.4); see ``functional.categorical_projection``.
 
@@ -439,7 +441,7 @@ def categorical_projection(
     """
     dtype = q.dtype
     q, r, d = _dense(q, dtype), _dense(rewards, dtype), _dense(dones, dtype)
-    z, g = _dense(locations, dtype), _dense(discounts, dtype)
+    z, g = _dense(centers, dtype), _dense(discounts, dtype)
     n, num_bins = q.shape
     out = torch.empty_like(q)
     KERNELS[dtype]["c51_project"](
@@ -457,12 +459,12 @@ def categorical_projection(
     return out
 
 
-def expected_value(logits: Tensor, centers: Tensor) -> Tensor:
+def softmax_expectation(logits: Tensor, centers: Tensor) -> Tensor:
     """``sum_j softmax(l_n)_j c_j`` for each row of ``(N, K)`` compute-dtype logits, in C.
 
     No autograd (the caller checks that no gradient is needed): one pass over the logits
     after their max, nothing stored but the ``(N,)`` result. See
-    ``functional.expected_value``.
+    ``functional.value_from_logits``.
     """
     logits = logits.contiguous()
     dtype = logits.dtype
