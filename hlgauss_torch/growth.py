@@ -349,32 +349,51 @@ def _grow_rows(t: Tensor, groups: int, k: int, below: int, above: int, fill: Ten
     return torch.cat([lo, old, hi], 1).reshape(groups * (below + k + above), *rest)
 
 
-def _reference_lse(linear: nn.Linear, logits: Tensor | None, groups: int, k: int) -> Tensor:
-    """The smallest ``logsumexp`` per output over the reference logits, ``(groups,)`` float64."""
+def _one_reference(logits: Any, groups: int, k: int) -> Tensor:
+    """``logits`` checked and viewed as ``(batch, groups, k)`` float64."""
+    if not isinstance(logits, Tensor):
+        raise TypeError(
+            f"logits must be a tensor or a list of tensors, got {type(logits).__name__}"
+        )
+    fits = logits.ndim >= 1 and logits.shape[-1] == groups * k
+    fits = fits or (logits.ndim >= 2 and logits.shape[-2:] == (groups, k))
+    if not fits or logits.numel() == 0:
+        raise ValueError(
+            f"logits have shape {tuple(logits.shape)}; expected a non-empty batch of the "
+            f"layer's logits before growth, (*batch, {groups * k}) or (*batch, {groups}, {k})"
+        )
+    ref = logits.detach().to(torch.float64).reshape(-1, groups, k)
+    if not bool(torch.isfinite(ref).all()):
+        raise ValueError("logits must be finite to place the new rows below them")
+    return ref
+
+
+def _reference_lse(
+    linears: Sequence[nn.Linear],
+    logits: Tensor | Sequence[Tensor] | None,
+    groups: int,
+    k: int,
+) -> Tensor:
+    """The smallest ``logsumexp`` per output over the reference logits, ``(groups,)`` float64.
+
+    The references are ``logits`` (one tensor or several), or else the biases of ``linears``.
+    """
     if logits is None:
-        assert linear.bias is not None
-        ref = linear.bias.detach().to(torch.float64).reshape(1, groups, k)
+        refs = [lin.bias.detach().to(torch.float64).reshape(1, groups, k) for lin in linears]
+    elif isinstance(logits, Tensor):
+        refs = [_one_reference(logits, groups, k)]
     else:
-        if not isinstance(logits, Tensor):
-            raise TypeError(f"logits must be a tensor, got {type(logits).__name__}")
-        fits = logits.ndim >= 1 and logits.shape[-1] == groups * k
-        fits = fits or (logits.ndim >= 2 and logits.shape[-2:] == (groups, k))
-        fits = fits or (groups == 1 and logits.ndim >= 1 and logits.shape[-1] == k)
-        if not fits or logits.numel() == 0:
-            raise ValueError(
-                f"logits have shape {tuple(logits.shape)}; expected a non-empty batch of the "
-                f"layer's logits before growth, (*batch, {groups * k}) or (*batch, {groups}, {k})"
-            )
-        ref = logits.detach().to(torch.float64).reshape(-1, groups, k)
-        if not bool(torch.isfinite(ref).all()):
-            raise ValueError("logits must be finite to place the new rows below them")
-    return torch.logsumexp(ref, -1).amin(0).cpu()
+        refs = [_one_reference(t, groups, k) for t in logits]
+        if not refs:
+            raise ValueError("logits is an empty list: pass at least one batch of logits")
+    lse = torch.stack([torch.logsumexp(ref, -1).amin(0).cpu() for ref in refs])
+    return lse.amin(0)
 
 
 def _new_bias(
     new_bias: float | Sequence[float] | Tensor | None,
-    linear: nn.Linear,
-    logits: Tensor | None,
+    linears: Sequence[nn.Linear],
+    logits: Tensor | Sequence[Tensor] | None,
     max_prob: float,
     groups: int,
     k: int,
@@ -395,7 +414,7 @@ def _new_bias(
         return b
     if not (isinstance(max_prob, numbers.Real) and 0.0 < float(max_prob) < 1.0):
         raise ValueError(f"max_prob must be in (0, 1), got {max_prob!r}")
-    return _reference_lse(linear, logits, groups, k) - math.log(n_new / float(max_prob))
+    return _reference_lse(linears, logits, groups, k) - math.log(n_new / float(max_prob))
 
 
 # --------------------------------------------------------------------------------------------
@@ -500,7 +519,7 @@ def grow_support(
     n_outputs: int | None = None,
     optimizers: Iterable[torch.optim.Optimizer] = (),
     copies: Iterable[nn.Module] = (),
-    logits: Tensor | None = None,
+    logits: Tensor | Sequence[Tensor] | None = None,
     max_prob: float = 1e-9,
     new_bias: float | Sequence[float] | Tensor | None = None,
 ) -> SupportGrowth:
@@ -529,9 +548,11 @@ def grow_support(
             :class:`~hlgauss_torch.CategoricalProjection` on the same bins), which get the
             same new support.
         logits: Optional ``(*batch, n_outputs * K)`` or ``(*batch, n_outputs, K)`` logits of
-            inputs the model sees, before growth: the new rows are placed below them. By
-            default the reference is the layer's bias (its logits at zero features); pass a
-            batch when the features move the logits far from it.
+            inputs the model sees, before growth, or a list of such batches (e.g. one per
+            critic of an ensemble grown together through ``copies``): the new rows, the same
+            in the layer and every copy, are placed below all of them. By default the
+            references are the biases of the layer and its copies (their logits at zero
+            features); pass a batch when the features move the logits far from them.
         max_prob: The most probability the new bins may take together at the reference
             logits, in ``(0, 1)``.
         new_bias: Instead of ``logits`` and ``max_prob``, the new rows' bias: a number or one
@@ -590,7 +611,7 @@ def grow_support(
         for lin in (linear, *copy_layers):
             _check_state(opt, lin.weight)
             _check_state(opt, lin.bias)
-    bias = _new_bias(new_bias, linear, logits, max_prob, groups, k, n_new)
+    bias = _new_bias(new_bias, [linear, *copy_layers], logits, max_prob, groups, k, n_new)
 
     # every check passed: from here on nothing raises
     grown = _grown_values(values, width, below, above)

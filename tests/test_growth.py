@@ -347,6 +347,42 @@ def test_copies_get_the_same_rows_and_support_holders_the_same_support() -> None
     assert proj.shape == (16, K + 6)
 
 
+def test_an_ensemble_grows_with_one_bias_below_every_members_logits() -> None:
+    """Two critics on one loss (and their targets): the new rows, the same everywhere, lie
+    ``log(n / max_prob)`` below the smaller logsumexp of the two critics' reference logits."""
+    torch.manual_seed(0)
+    loss = HLGaussLoss(LO, HI, K)
+    critics = [make_net(loss, head=False) for _ in range(2)]
+    targets = [copy.deepcopy(c) for c in critics]
+    x = torch.randn(32, 5)
+    with torch.no_grad():
+        critics[1][-1].bias.sub_(8.0)  # the second critic's logits sit far lower
+    refs = [c(x) for c in critics]
+    before = [loss.value_from_logits(logits_of(c, x, K)).detach() for c in (*critics, *targets)]
+    g = grow_support(
+        loss,
+        critics[0][-1],
+        above=5,
+        copies=[critics[1][-1], *(t[-1] for t in targets)],
+        logits=refs,
+    )
+    lse = torch.stack([torch.logsumexp(r.double().view(-1, A, K), -1).amin(0) for r in refs])
+    expected = lse.amin(0) - math.log(5 / 1e-9)
+    torch.testing.assert_close(torch.tensor(g.new_bias, dtype=torch.float64), expected)
+    for net, v in zip((*critics, *targets), before):
+        after = loss.value_from_logits(logits_of(net, x, K + 5)).detach()
+        torch.testing.assert_close(after, v, rtol=1e-6, atol=1e-5)
+    layer = nn.Linear(IN, K)
+    other = nn.Linear(IN, K)
+    with torch.no_grad():
+        other.bias.sub_(5.0)
+    lower = float(torch.logsumexp(other.bias.detach().double(), 0))
+    g = grow_support(HLGaussLoss(LO, HI, K), layer, below=1, copies=[other])
+    assert g.new_bias[0] == pytest.approx(lower - math.log(1 / 1e-9))  # below the copy's bias
+    with pytest.raises(ValueError, match="logits is an empty list"):
+        grow_support(HLGaussLoss(LO, HI, K), nn.Linear(IN, K), above=1, logits=[])
+
+
 def test_hl_gauss_with_a_projection_of_its_centres_as_copy() -> None:
     loss = HLGaussLoss(LO, HI, K)
     projection = CategoricalProjection(centers=loss.centers)
