@@ -156,7 +156,7 @@ def test_growth_keeps_predictions_losses_and_gradients(
     span = g.max_value - g.min_value
     if dtype == torch.float64:  # the bounds themselves
         assert float((new_value - value).abs().max()) <= 1e-9 * span * (1 + 1e-6)
-        assert abs(float(after - before)) <= 1e-9 * (1 + 1e-6)
+        assert abs(float((after - before).detach())) <= 1e-9 * (1 + 1e-6)
         atol_v, atol_l = 0.0, 0.0
     else:
         atol_v = 4 * torch.finfo(torch.float32).eps * max(abs(g.min_value), abs(g.max_value))
