@@ -3,8 +3,9 @@
 The environments see nothing of this one: each gets torch first (the version installed here),
 then the wheel built from this checkout with one extra, from the package index, as a user
 installs it. The core runs the README's plain-PyTorch snippets; ``[sb3]`` the README's SB3 and
-DQN snippets and ``examples/05``; ``[zoo]`` the launcher's commands. One environment per
-extra, shared by that extra's tests: torch is installed once and the environment copied.
+DQN snippets and ``examples/05``; ``[zoo]`` the launcher's commands; ``[examples]`` the demo
+and every example script. One environment per extra: torch is installed once and that
+environment copied for each.
 """
 
 from __future__ import annotations
@@ -96,6 +97,11 @@ def zoo(torch_venv: Path, wheel: Path) -> Path:
     return _venv_with(torch_venv, wheel, "zoo")
 
 
+@pytest.fixture(scope="session")
+def examples(torch_venv: Path, wheel: Path) -> Path:
+    return _venv_with(torch_venv, wheel, "examples")
+
+
 def _runner(python: Path, cwd: Path) -> Callable[..., subprocess.CompletedProcess[str]]:
     """Runs ``python args...`` outside the checkout (so the installed copy is imported)."""
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")}
@@ -140,34 +146,32 @@ def test_core_alone_runs_the_readme_plain_pytorch_snippets(core: Path, tmp_path:
     assert _run_programs(core, tmp_path, needs_sb3=False)
 
 
+# one test per extra: under pytest-xdist each worker builds the environments of the tests it
+# runs, so a test of its own keeps each environment built once
+
+
 def test_sb3_alone_runs_the_readme_sb3_snippets_and_examples_05(sb3: Path, tmp_path: Path) -> None:
     run = _runner(sb3, tmp_path)
     assert _ok(run("-c", HAS, "rl_zoo3")).strip() == "False", "rl_zoo3 came with [sb3]"
     assert _run_programs(sb3, tmp_path, needs_sb3=True)
     out = _ok(run(str(ROOT / "examples" / "05_plain_pytorch_dqn.py"), "--learning-rate", "1e-3"))
     assert "hl_gauss at learning rate 0.001" in out, out
-
-
-def test_sb3_alone_launcher_names_the_zoo_extra(sb3: Path, tmp_path: Path) -> None:
-    proc = _runner(sb3, tmp_path)("-m", "hlgauss_torch.zoo", "train", "--algo", "hlgauss_dqn")
+    # the launcher without [zoo]: the extra to install, not a traceback
+    proc = run("-m", "hlgauss_torch.zoo", "train", "--algo", "hlgauss_dqn")
     assert proc.returncode == 1, proc.stdout + proc.stderr
     assert 'pip install "hlgauss-torch[zoo]"' in proc.stderr, proc.stderr
     assert "Traceback" not in proc.stderr, proc.stderr
 
 
-def test_zoo_alone_help_lists_the_commands_without_a_traceback(zoo: Path, tmp_path: Path) -> None:
+def test_zoo_alone_runs_every_launcher_command(zoo: Path, tmp_path: Path) -> None:
     run = _runner(zoo, tmp_path)
     out = _ok(run("-m", "hlgauss_torch.zoo", "--help"))
     assert "Traceback" not in out, out
-    for command in ("train", "enjoy", "record_video", "plot_train", "all_plots"):
-        assert command in out
     for command in ("train", "enjoy", "record_video", "plot_train", "plot_from_file", "all_plots"):
-        out = _ok(run("-m", "hlgauss_torch.zoo", command, "--help"))
-        assert "usage:" in out and "Traceback" not in out, (command, out)
+        assert command in out
+        help_out = _ok(run("-m", "hlgauss_torch.zoo", command, "--help"))
+        assert "usage:" in help_out and "Traceback" not in help_out, (command, help_out)
 
-
-def test_zoo_alone_trains_enjoys_records_and_plots(zoo: Path, tmp_path: Path) -> None:
-    run = _runner(zoo, tmp_path)
     common = ["--algo", "hlgauss_dqn", "--env", "CartPole-v1", "-f", "logs", "--seed", "0"]
     out = _ok(run(
         "-m", "hlgauss_torch.zoo", "train", *common, "-n", "400", "--eval-freq", "-1",
@@ -181,3 +185,13 @@ def test_zoo_alone_trains_enjoys_records_and_plots(zoo: Path, tmp_path: Path) ->
     assert list((tmp_path / "logs").rglob("*.mp4")), "record_video wrote no video"
     _ok(run("-m", "hlgauss_torch.zoo", "plot_train", "-a", "hlgauss_dqn", "-e", "CartPole-v1",
             "-f", "logs", "-w", "5"))  # fmt: skip
+
+
+def test_examples_alone_runs_the_demo_and_the_example_scripts(
+    examples: Path, tmp_path: Path
+) -> None:
+    run = _runner(examples, tmp_path)
+    out = _ok(run("-m", "hlgauss_torch.demo"))  # the README's quick start, HLGAUSS_QUICK=1
+    assert "| loss | seeds |" in out, out  # its comparison table
+    for script in sorted((ROOT / "examples").glob("[0-9]*.py")):
+        _ok(run(str(script)))
