@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
-import gzip
 import hashlib
-import io
 import json
+import lzma
 import os
 import platform
 import subprocess
@@ -55,8 +54,9 @@ def environment() -> dict[str, Any]:
     return info
 
 
-#: the compressed runs file of a sweep, beside its per-run cache: ``results/<name>/runs.jsonl.gz``
-RUNS_FILE = "runs.jsonl.gz"
+#: the compressed runs file of a sweep, beside its per-run cache: ``results/<name>/runs.jsonl.xz``
+#: (xz rather than gzip: markedly smaller on these runs, so that the largest sweep stays under 3 MB)
+RUNS_FILE = "runs.jsonl.xz"
 #: the ``environment()`` fields that say which software made a run (not when or how loaded)
 VERSION_KEYS = (
     "python",
@@ -93,8 +93,8 @@ class RawStore:
 
     Each finished unit of work is saved at once as ``results/<name>/raw/<key>.json`` (a
     killed run loses at most the unit it was in); that folder is a local cache, not part of
-    the repository. ``write_runs()`` gathers every run into ``results/<name>/runs.jsonl.gz``
-    (gzip-compressed JSON lines, one ``{"key", "versions", "record"}`` row a run, in key
+    the repository. ``write_runs()`` gathers every run into ``results/<name>/runs.jsonl.xz``
+    (xz-compressed JSON lines, one ``{"key", "versions", "record"}`` row a run, in key
     order, byte-for-byte the same for the same runs), the file the repository keeps. Reading
     merges the two: a run in the cache replaces the runs file's row of the same key, so runs
     copied into ``raw/`` are summarised with the rest, and a fresh clone (no cache) reads the
@@ -154,8 +154,11 @@ class RawStore:
             if run_versions is None and fresh is None:
                 fresh = versions()
             rows.append({"key": key, "versions": run_versions or fresh, "record": record})
-        data = encode_runs(rows)
-        if not self.runs_path.exists() or self.runs_path.read_bytes() != data:
+        # compressing takes seconds: only when the rows changed
+        if [*old.values()] == rows and self.runs_path.exists():
+            data = self.runs_path.read_bytes()
+        else:
+            data = encode_runs(rows)
             tmp = self.runs_path.with_suffix(".tmp")
             tmp.write_bytes(data)
             tmp.replace(self.runs_path)
@@ -167,20 +170,20 @@ class RawStore:
         }
 
 
+def _runs_text(rows: list[dict[str, Any]]) -> str:
+    return "".join(json.dumps(row, separators=(",", ":")) + "\n" for row in rows)
+
+
 def encode_runs(rows: list[dict[str, Any]]) -> bytes:
-    """Rows as gzip-compressed JSON lines, with no timestamp (the same rows, the same bytes)."""
-    text = "".join(json.dumps(row, separators=(",", ":")) + "\n" for row in rows)
-    buf = io.BytesIO()
-    with gzip.GzipFile(filename="", mode="wb", fileobj=buf, mtime=0, compresslevel=9) as f:
-        f.write(text.encode())
-    return buf.getvalue()
+    """Rows as xz-compressed JSON lines (no timestamp: the same rows, the same bytes)."""
+    return lzma.compress(_runs_text(rows).encode(), preset=6)
 
 
 def read_runs(path: Path) -> list[dict[str, Any]]:
     """The rows of a runs file (``[]`` when it does not exist)."""
     if not path.exists():
         return []
-    with gzip.open(path, "rt") as f:
+    with lzma.open(path, "rt") as f:
         return [json.loads(line) for line in f if line.strip()]
 
 

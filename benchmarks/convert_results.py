@@ -5,7 +5,7 @@ files of ``results/<name>/raw/``. This script, for each sweep of ``SWEEPS``:
 
 1. reads the old summary and the old per-run files from a git revision (``--old``, default
    ``HEAD``) and the per-run files on disk;
-2. writes ``results/<name>/runs.jsonl.gz`` from every run (``RawStore.write_runs``; the rows
+2. writes ``results/<name>/runs.jsonl.xz`` from every run (``RawStore.write_runs``; the rows
    carry the versions the old summary recorded);
 3. checks that the runs file holds every old per-run file's record unchanged and every run the
    old summary embedded (counts, and each record compared as JSON text);

@@ -344,7 +344,7 @@ def index() -> str:
         "`tests/test_results_data.py` fails when it is stale. One row a results file: the "
         "script that wrote it, a hash of its configuration, the commit and date it was "
         "written at, the runs it holds of those it plans, and the pages that cite it. A "
-        "sweep's runs are in `<name>/runs.jsonl.gz` (one JSON row a run: key, versions, "
+        "sweep's runs are in `<name>/runs.jsonl.xz` (one JSON row a run: key, versions, "
         "record); `<name>.json` holds the aggregates and that file's sha256.",
         "",
         "| results | script | config | commit | date | runs done | status | cited by |",

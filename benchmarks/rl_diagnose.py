@@ -642,7 +642,7 @@ def sweep(
     """Command line of a one-factor sweep: runs the missing (game, variant, seed), then reports.
 
     Each finished run is saved under ``results/<name>/raw`` (a local cache) and skipped next
-    time; every run is then kept in ``results/<name>/runs.jsonl.gz`` (``RawStore``), from
+    time; every run is then kept in ``results/<name>/runs.jsonl.xz`` (``RawStore``), from
     which ``--no-train`` also summarises a fresh clone, and the aggregates go to
     ``results/<name>.{json,md,png}`` (``<name>_quick`` in quick mode). An invocation for a
     subset (``--seeds``, ``--variants`` or ``--steps`` other than the sweep's own) writes

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-import gzip
 import hashlib
 import json
+import lzma
 import math
 import re
 import shlex
@@ -40,13 +40,13 @@ def test_runs_file_keeps_every_run_and_a_fresh_clone_reads_it(results: Path) -> 
     store.save("b__1", {"area": 2.0, "curve": [1.0, float("nan")]})
     store.save("a__0", {"area": 1.0, "curve": [0.5]})
     info = store.write_runs({"torch": "x"})
-    path = results / "toy" / "runs.jsonl.gz"
+    path = results / "toy" / "runs.jsonl.xz"
     assert info == {
-        "file": "toy/runs.jsonl.gz",
+        "file": "toy/runs.jsonl.xz",
         "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
         "rows": 2,
     }
-    rows = [json.loads(line) for line in gzip.open(path, "rt")]
+    rows = [json.loads(line) for line in lzma.open(path, "rt")]
     assert [r["key"] for r in rows] == ["a__0", "b__1"]
     assert rows[0] == {
         "key": "a__0",
@@ -59,7 +59,7 @@ def test_runs_file_keeps_every_run_and_a_fresh_clone_reads_it(results: Path) -> 
     assert fresh.has("b__1") and not fresh.has("c__0")
     (a, b) = fresh.load_all()
     assert a == {"area": 1.0, "curve": [0.5]} and math.isnan(b["curve"][1])
-    # the same runs write the same bytes (no timestamp in the gzip header)
+    # the same runs write the same bytes (no timestamp in the file)
     assert fresh.write_runs()["sha256"] == info["sha256"]
 
 
@@ -73,7 +73,7 @@ def test_runs_copied_into_the_cache_join_the_runs_file(results: Path) -> None:
     store.save("a__1", {"area": 3.0})
     store.save("a__0", {"area": 1.5})
     store.write_runs({"torch": "new"})
-    rows = _common.read_runs(results / "toy" / "runs.jsonl.gz")
+    rows = _common.read_runs(results / "toy" / "runs.jsonl.xz")
     assert [(r["key"], r["record"]["area"], r["versions"]) for r in rows] == [
         ("a__0", 1.5, {"torch": "new"}),
         ("a__1", 3.0, {"torch": "new"}),
