@@ -300,8 +300,10 @@ def fill(text: str) -> str:
 
 
 def cited_by(name: str) -> list[str]:
-    """The pages that link to or name a results file or the script of ``name``."""
-    pattern = re.compile(rf"(?<!\w){re.escape(name)}(?=\.(?:py|md|json|png)\b|/)")
+    """The pages that link to, name or quote (a generated part) the results of ``name``."""
+    pattern = re.compile(
+        rf"(?<!\w){re.escape(name)}(?=\.(?:py|md|json|png)\b|/)|generated:{re.escape(name)}:"
+    )
     return [p.relative_to(ROOT).as_posix() for p in pages() if pattern.search(p.read_text())]
 
 
