@@ -5,12 +5,13 @@ ablation, the categorical Q-network of ``"hl_gauss"`` (the same head, on the sam
 trained by the squared error between its expected value and the TD target. It separates the
 representation (a softmax over bins) from the loss (cross-entropy vs regression). The recipe
 functions here accept it too: its recipe is MSE's (the same learning-rate sweep chose the same
-rate for both), with the loss swapped.
+rate for both), with the loss swapped. ``AblationDQN._loss`` also gives the scalar losses'
+minibatch loss, which the diagnostics of ``benchmarks/rl_diagnose.py`` differentiate.
 """
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal, cast
 
 import torch as th
 from torch import nn
@@ -21,15 +22,24 @@ from hlgauss_torch.sb3 import cartpole_dqn_kwargs as _cartpole_dqn_kwargs
 from hlgauss_torch.sb3 import minatar_dqn_kwargs as _minatar_dqn_kwargs
 from hlgauss_torch.sb3.common.support import make_loss
 
+if TYPE_CHECKING:
+    from hlgauss_torch.sb3.dqn import DQNLoss as LibraryLoss
+
 __all__ = ["ABLATIONS", "AblationDQN", "DQNLoss", "cartpole_dqn_kwargs", "minatar_dqn_kwargs"]
 
 DQNLoss = Literal["hl_gauss", "two_hot", "c51", "mse", "huber", "mse_categorical"]
 #: the losses this module adds to the library's
 ABLATIONS = ("mse_categorical",)
+#: the library's losses that train through SB3's DQN code
+SCALAR_LOSSES = ("mse", "huber")
 
 
 class AblationDQN(HLGaussDQN):
     """``HLGaussDQN`` that also trains ``loss="mse_categorical"``."""
+
+    def __init__(self, *args: Any, loss: DQNLoss = "hl_gauss", **kwargs: Any) -> None:
+        # HLGaussDQN validates the name where it builds the loss (_make_loss, overridden here)
+        super().__init__(*args, loss=cast("LibraryLoss", loss), **kwargs)
 
     def _make_loss(self) -> nn.Module | None:
         if self.loss != "mse_categorical":
@@ -37,7 +47,7 @@ class AblationDQN(HLGaussDQN):
         # the HL-Gauss loss of the same support: its centres are the network's bins
         return make_loss("hl_gauss", self.v_min, self.v_max, self.num_bins)
 
-    def _loss(
+    def _loss(  # type: ignore[override]
         self,
         observations: Any,
         actions: th.Tensor,
@@ -45,7 +55,20 @@ class AblationDQN(HLGaussDQN):
         rewards: th.Tensor,
         dones: th.Tensor,
         discounts: th.Tensor | float,
-    ) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+    ) -> tuple[th.Tensor, th.Tensor, th.Tensor | None]:
+        """The minibatch loss, TD targets and taken actions' logits, for every loss.
+
+        The scalar losses (which train through SB3's code) get SB3's TD loss here too, with
+        ``None`` for the logits, so that the diagnostics (``benchmarks/rl_diagnose.py``) can
+        take its gradient.
+        """
+        if self.loss in SCALAR_LOSSES:
+            with th.no_grad():
+                next_q = self.q_net_target(next_observations).max(dim=1, keepdim=True).values
+                target_q = rewards + (1 - dones) * discounts * next_q
+            current_q = th.gather(self.q_net(observations), dim=1, index=actions.long())
+            loss_fn = F.smooth_l1_loss if self.loss == "huber" else F.mse_loss
+            return loss_fn(current_q, target_q), target_q, None
         if self.loss != "mse_categorical":
             return super()._loss(
                 observations, actions, next_observations, rewards, dones, discounts

@@ -2,8 +2,9 @@
 
 Run ``python -m hlgauss_torch.demo`` (needs the ``sb3`` and ``examples`` extras). It trains
 :class:`hlgauss_torch.sb3.HLGaussDQN` twice on the same seeds, with the HL-Gauss cross-entropy and
-with the plain mean squared TD error (same network body, same code path, rl-zoo3's CartPole
-hyper-parameters), prints a comparison table and saves a plot of the learning curves.
+with the plain mean squared TD error (SB3's DQN with the squared error in place of the Huber
+loss; the same MLP body and rl-zoo3's CartPole hyper-parameters), prints a comparison table and
+saves a plot of the learning curves.
 
 ``HLGAUSS_QUICK=1`` shrinks it to a smoke test of a few seconds.
 """

@@ -75,8 +75,9 @@ class HLGaussDQN(CategoricalAlgorithm, DQN):
 
     The algorithm builds its loss from ``loss``, ``v_min``, ``v_max``, ``num_bins``,
     ``sigma`` and ``sigma_ratio`` (validated there) and gives the loss's centres to the
-    policy. ``load`` refuses a model whose networks were saved on another support (e.g. a
-    ``"c51"`` model loaded with ``custom_objects={"loss": "hl_gauss"}``).
+    policy. ``load`` refuses, with a ``RuntimeError`` naming the fix, a model whose networks
+    were saved on another support (e.g. a ``"c51"`` model loaded with
+    ``custom_objects={"loss": "hl_gauss"}``).
 
     Returns outside ``[v_min, v_max]``: targets are clipped into the support (HL-Gauss puts the
     Gaussian's outside mass on the end bin, Two-Hot and C51 put it on the end atom), so the
