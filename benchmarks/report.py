@@ -8,7 +8,9 @@ from the summaries under ``results/``. ``SPEC`` is either
   (a list index is a number) and written in ``FORMAT`` (``FORMATS``), e.g.
   ``rl_scale:summary,effects,MinAtar,hl_gauss_w1_vs_mse_w1,area:pct_ci`` -> ``+2 % [-4 %, +9 %]``;
 - ``SWEEP:runs:VARIANT+VARIANT``: the number of runs the summary holds of those variants;
-- the name of a block in ``BLOCKS`` (the README's table of what was measured).
+- the name of a block in ``BLOCKS`` (the README's table of what was measured), or
+  ``table:SWEEP:HEADING[:N]``: table ``N`` (default the first) of the section of
+  ``results/SWEEP.md`` whose heading starts with ``HEADING`` (``#``: before the first section).
 
 It also writes ``results/INDEX.md`` (one row a results file: script, configuration hash,
 commit, date, runs done of planned, status, the pages that cite it) and the README's figure,
@@ -84,6 +86,7 @@ FORMATS: dict[str, Callable[[Any], str]] = {
     "pct": lambda v: pct(v[0] if isinstance(v, list) else v),
     "pct_abs": lambda v: f"{abs(100 * (v[0] if isinstance(v, list) else v)):.0f} %",
     "p_ci": _ci(lambda x: f"{x:.2f}"),
+    "iqm_ci": _ci(lambda x: f"{x:.3f}"),
     "p": lambda v: f"{(v[0] if isinstance(v, list) else v):.2f}",
     "int": lambda v: str(int(v)),
 }
@@ -285,12 +288,52 @@ def measured_figure(path: Path = FIGURE) -> None:
 BLOCKS: dict[str, Callable[[], str]] = {"what-we-measured": measured_table}
 
 
+def results_table(name: str, heading: str, index: int = 0) -> str:
+    """Table ``index`` of the section of ``results/<name>.md`` whose heading starts with
+    ``heading`` (``#`` for the part before the first ``##`` section), as it is there."""
+    sections: dict[str, list[str]] = {"#": []}
+    current = "#"
+    for line in (RESULTS / f"{name}.md").read_text().splitlines():
+        if line.startswith("## "):
+            current = line[3:]
+            sections[current] = []
+        else:
+            sections[current].append(line)
+    found = [body for title, body in sections.items() if title.startswith(heading)]
+    if not found:
+        raise KeyError(f"results/{name}.md has no section '{heading}'")
+    tables: list[list[str]] = []
+    for line in found[0]:
+        if line.startswith("|"):
+            if not tables or not tables[-1] or not tables[-1][-1].startswith("|"):
+                tables.append([])
+            tables[-1].append(line)
+        elif tables and tables[-1]:
+            tables.append([])
+    tables = [t for t in tables if t]
+    if index >= len(tables):
+        raise KeyError(f"results/{name}.md, section '{heading}', has no table {index}")
+    return "\n".join(tables[index])
+
+
+def block(spec: str) -> str | None:
+    """The text of a block generated part, or None when ``spec`` names a value."""
+    if spec in BLOCKS:
+        return BLOCKS[spec]()
+    if spec.startswith("table:"):
+        _, name, *rest = spec.split(":")
+        index = int(rest.pop()) if rest[-1].isdigit() else 0
+        return results_table(name, ":".join(rest), index)
+    return None
+
+
 def fill(text: str) -> str:
     """``text`` with every generated part rewritten from the results."""
 
     def sub(m: re.Match[str]) -> str:
         spec = m["spec"].strip()
-        body = f"\n{BLOCKS[spec]()}\n" if spec in BLOCKS else value(spec)
+        text = block(spec)
+        body = value(spec) if text is None else f"\n{text}\n"
         return f"<!-- generated:{spec} -->{body}<!-- /generated -->"
 
     return MARK.sub(sub, text)
