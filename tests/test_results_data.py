@@ -256,3 +256,13 @@ def test_a_run_missing_from_the_runs_file_fails_the_check(monkeypatch) -> None:
     monkeypatch.setattr(convert_results, "old_files", lambda rev, name: (old_extra, records))
     with pytest.raises(SystemExit, match="in no per-run file"):
         convert_results.verify("nonstationarity", "x", numbers=False)
+
+
+def test_a_table_block_copies_its_results_table() -> None:
+    table = report.results_table("ablations", "Representation")
+    assert table.splitlines()[:2] == ["| method | RMSE |", "|---|---|"]
+    assert table in (report.RESULTS / "ablations.md").read_text()
+    stale = "<!-- generated:table:ablations:Representation -->\n| old |\n<!-- /generated -->"
+    assert report.fill(stale) == stale.replace("| old |", table)
+    with pytest.raises(KeyError, match="has no section 'Nothing'"):
+        report.results_table("ablations", "Nothing")
