@@ -38,7 +38,24 @@ from .native._abi import MAX_ROW_WINDOW
 #:   gradient runs in the native kernel from this many logits (below it the call's fixed cost
 #:   is the whole time).
 #:
-#: Measured with ``benchmarks/loss_speed.py``.
+#: Why each path is kept: its time over the next-simplest path's, forward + backward in
+#: float32 on one CPU thread, the paths alternated in one process (a shared 2-core machine,
+#: so only ratios well away from 1 are read; shapes are rows x bins):
+#:
+#: * native kernels (target built in the rows) over PyTorch's dense path: HL-Gauss 0.54 at
+#:   32 x 51, 0.47 at 256 x 51, 0.20 at 4096 x 101; Two-Hot 0.35, 0.34, 0.21.
+#: * HL-Gauss's window-edges kernel over the row kernel, from ``NATIVE_ROW_MAX_LOGITS``: 0.77
+#:   at 18432 x 51, 0.84 at 65536 x 101 (and the row kernel's 0.81 of it at 4096 x 101).
+#: * PyTorch's window of bins over its dense target (the path without kernels: GPUs,
+#:   ``set_enabled(False)``), above ``DENSE_MAX_LOGITS``: HL-Gauss 0.53 at 4096 x 101, 0.50
+#:   at 18432 x 51, 0.37 at 65536 x 101 (dense wins below it: 1.26 at 256 x 51).
+#: * the native cross-entropy against given probabilities (C51) over PyTorch's, from
+#:   ``NATIVE_MIN_LOGITS``: 0.36 at 18432 x 51, 0.46-0.50 at 4096 x 101, 0.30 at 65536 x 101.
+#: * ``value_from_logits`` in the kernel over softmax + matmul, without a gradient: 0.53 at
+#:   4096 x 101 and 65536 x 101, 0.73 at 18432 x 51.
+#:
+#: ``PLAIN_WINDOW`` is kept for correctness, not speed: the tracers and ``torch.func``
+#: transforms cannot run the custom autograd Function.
 THRESHOLDS: dict[str, int] = {
     "DENSE_MAX_LOGITS": 64 * 1024,
     "NATIVE_MIN_LOGITS": 16 * 1024,
