@@ -1,8 +1,10 @@
 """rl-zoo3 launcher: rl-zoo3's own CLI with ``hlgauss_dqn``, ``hlgauss_ppo`` and ``hlgauss_sac``.
 
 Needs the optional extra ``[zoo]`` (rl_zoo3 and the modules it imports without declaring
-them: ``requests``, ``seaborn`` and ``scipy`` for its plots, ``pygame`` for ``record_video``
-on classic-control environments): ``pip install -e ".[zoo]"`` from a checkout.
+them: ``requests``, ``seaborn`` and ``scipy`` for its plots; ``pygame`` for ``record_video``
+on classic-control environments, ``tensorboard`` for ``--tensorboard-log``):
+``pip install -e ".[zoo]"`` from a checkout. ``python -m hlgauss_torch.zoo --help`` lists the
+commands (:func:`usage`); a missing module is reported with the extra to install.
 :func:`register` adds :class:`~hlgauss_torch.sb3.HLGaussDQN`,
 :class:`~hlgauss_torch.sb3.HLGaussPPO` and :class:`~hlgauss_torch.sb3.HLGaussSAC` to
 rl-zoo3's algorithm table (``rl_zoo3.ALGOS``) and to its hyper-parameter samplers (those of
