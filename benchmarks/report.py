@@ -71,8 +71,9 @@ def lookup(name: str, keys: Sequence[str]) -> Any:
 
 
 def pct(x: float) -> str:
-    """A relative effect as a signed percentage: ``0.022 -> '+2 %'``."""
-    return f"{100 * x:+.0f} %"
+    """A relative effect as a signed percentage: ``0.022 -> '+2 %'`` (``'0 %'`` once rounded)."""
+    text = f"{100 * x:+.0f} %"
+    return "0 %" if text in ("+0 %", "-0 %") else text
 
 
 def _ci(fmt: Callable[[float], str]) -> Callable[[Any], str]:
