@@ -17,7 +17,8 @@ commit, date, runs done of planned, status, the pages that cite it) and the READ
 ``results/what_we_measured.png``.
 
 Run: ``python -m benchmarks.report`` (writes) or ``python -m benchmarks.report --check``
-(exits 1 naming each stale page or a summary whose runs file changed since it was written).
+(exits 1 naming each stale page, a stale index or figure, or a summary whose runs file changed
+since it was written).
 """
 
 from __future__ import annotations
@@ -254,8 +255,31 @@ def measured_table() -> str:
     return "\n".join(lines)
 
 
+def figure_data() -> str:
+    """A hash of what the README's figure shows: each row's label, result and seeds."""
+    data = [(r.setting, r.budget, lookup(r.sweep, r.keys), seeds_of(r)) for r in MEASURED]
+    return hashlib.sha256(json.dumps(data).encode()).hexdigest()
+
+
+def png_text(path: Path) -> dict[str, str]:
+    """The ``tEXt`` entries of a PNG file (where matplotlib writes its metadata)."""
+    data, out, pos = path.read_bytes(), {}, 8
+    while pos < len(data):
+        size = int.from_bytes(data[pos : pos + 4], "big")
+        kind, body = data[pos + 4 : pos + 8], data[pos + 8 : pos + 8 + size]
+        if kind == b"tEXt":
+            key, _, text = body.partition(b"\0")
+            out[key.decode("latin-1")] = text.decode("latin-1")
+        pos += 12 + size
+    return out
+
+
 def measured_figure(path: Path = FIGURE) -> None:
-    """The README's figure: every row of the table with its interval."""
+    """The README's figure: every row of the table with its interval.
+
+    The PNG's ``Description`` holds :func:`figure_data`, so that a stale figure is found
+    without comparing pixels.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -282,7 +306,7 @@ def measured_figure(path: Path = FIGURE) -> None:
         ax.invert_yaxis()
         ax.set_xlabel(label + ("" if ref else " (%)"), fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=100, metadata={"Software": None})
+    fig.savefig(path, dpi=100, metadata={"Software": None, "Description": figure_data()})
     plt.close(fig)
 
 
@@ -424,6 +448,8 @@ def problems() -> list[str]:
             out.append(f"{page.relative_to(ROOT)}: a generated part is stale")
     if not INDEX.exists() or INDEX.read_text() != index():
         out.append(f"{INDEX.relative_to(ROOT)} is stale")
+    if not FIGURE.exists() or png_text(FIGURE).get("Description") != figure_data():
+        out.append(f"{FIGURE.name} is stale")
     for name in results_files():
         runs = summary(name).get("runs")
         if isinstance(runs, dict) and "file" in runs:

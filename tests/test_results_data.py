@@ -266,3 +266,15 @@ def test_a_table_block_copies_its_results_table() -> None:
     assert report.fill(stale) == stale.replace("| old |", table)
     with pytest.raises(KeyError, match="has no section 'Nothing'"):
         report.results_table("ablations", "Nothing")
+
+
+def test_a_stale_figure_is_found(tmp_path: Path, monkeypatch) -> None:
+    pytest.importorskip("matplotlib")
+    figure = tmp_path / "figure.png"
+    report.measured_figure(figure)
+    assert report.png_text(figure)["Description"] == report.figure_data()
+    monkeypatch.setattr(report, "FIGURE", figure)
+    assert not [p for p in report.problems() if "figure" in p]
+    # the same figure after a result it shows changed
+    monkeypatch.setattr(report, "figure_data", lambda: "another hash")
+    assert [p for p in report.problems() if "figure.png is stale" in p]
