@@ -161,7 +161,6 @@ class HLGaussLoss(_CategoricalLoss):
         edges: ``(K + 1,)`` bin edges (a buffer).
         centers: ``(K,)`` bin centres ``(e_i + e_{i+1}) / 2``, where the readouts put each
             bin's value (a buffer).
-        sigma: The Gaussian's standard deviation in value units; checked when assigned.
 
     Raises:
         ValueError: For a ``sigma`` (or ``sigma * bin_width``) that is not finite or is below
