@@ -50,7 +50,9 @@ from .native._abi import MAX_ROW_WINDOW
 #:   ``set_enabled(False)``), above ``DENSE_MAX_LOGITS``: HL-Gauss 0.53 at 4096 x 101, 0.50
 #:   at 18432 x 51, 0.37 at 65536 x 101 (dense wins below it: 1.26 at 256 x 51).
 #: * the native cross-entropy against given probabilities (C51) over PyTorch's, from
-#:   ``NATIVE_MIN_LOGITS``: 0.36 at 18432 x 51, 0.46-0.50 at 4096 x 101, 0.30 at 65536 x 101.
+#:   ``NATIVE_MIN_LOGITS``: 0.36 at 18432 x 51, 0.46-0.50 at 4096 x 101, 0.30 at 65536 x 101;
+#:   against HL-Gauss's truncated target built in PyTorch: 0.77 at 4096 x 101, 0.79 at
+#:   18432 x 51, 0.73 at 65536 x 101.
 #: * ``value_from_logits`` in the kernel over softmax + matmul, without a gradient: 0.53 at
 #:   4096 x 101 and 65536 x 101, 0.73 at 18432 x 51.
 #:
