@@ -186,7 +186,7 @@ def test_pure_python_wheel_says_why_it_has_no_kernels(tmp_path: Path) -> None:
 
 
 def test_info_says_which_path_runs_in_this_process() -> None:
-    previous = native.enabled()
+    previous = _loader.enabled()
     with _backend.force(native=False):
         info = native.info()
         assert info["path"] == "pytorch" and info["enabled"] is False
