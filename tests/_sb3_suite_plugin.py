@@ -56,6 +56,20 @@ LEFT_OUT = {
     "test_logger.py::test_fps_logger",
 }
 
+#: Cases that write ``th.rand_like`` values into every entry of the networks' state dicts, the
+#: categorical head's support (its bin centres) included: the head refuses centres that are not
+#: increasing and ``HLGaussDQN`` refuses networks saved on another support, so these cases run
+#: ``HLGaussDQN`` with SB3's own network (``loss="huber"``). They still test its save, load and
+#: ``set_parameters``; the categorical network's round trips are tested in tests/test_sb3_*.py.
+RANDOMISE_EVERY_STATE_ENTRY = (
+    "test_her.py::test_save_load[False-HLGaussDQN]",
+    "test_save_load.py::test_save_load[HLGaussDQN]",
+    "test_save_load.py::test_save_load_policy[False-MlpPolicy-HLGaussDQN]",
+    "test_save_load.py::test_save_load_policy[False-CnnPolicy-HLGaussDQN]",
+    "test_save_load.py::test_save_load_q_net[MlpPolicy-HLGaussDQN]",
+    "test_save_load.py::test_save_load_q_net[CnnPolicy-HLGaussDQN]",
+)
+
 #: arguments added to the ``DQN(...)`` calls of these cases, and why (see the module docstring)
 EXTRA_KWARGS: dict[str, dict[str, Any]] = {
     # SB3's DQN itself: a single-seed learning threshold that SB3's own DQN meets at this seed
@@ -105,6 +119,21 @@ def _extra_kwargs(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatc
         return HLGaussDQN(*args, **kwargs)
 
     monkeypatch.setattr(request.module, "DQN", dqn)
+
+
+@pytest.fixture(autouse=True)
+def _sb3_network_where_every_state_entry_is_randomised(
+    request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Builds the :data:`RANDOMISE_EVERY_STATE_ENTRY` cases' models with ``loss="huber"``."""
+    if not any(request.node.nodeid.endswith(name) for name in RANDOMISE_EVERY_STATE_ENTRY):
+        return
+    init = HLGaussDQN.__init__
+
+    def init_huber(self: Any, *args: Any, loss: str = "huber", **kwargs: Any) -> None:
+        init(self, *args, loss=loss, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(HLGaussDQN, "__init__", init_huber)
 
 
 def _is_dqn_case(item: pytest.Item) -> bool:
