@@ -58,7 +58,7 @@ from torch import Tensor, nn
 
 from .heads import CategoricalHead
 from .losses import C51Loss, CategoricalProjection, HLGaussLoss, TwoHotLoss
-from .support import bin_centers, padded_range, return_range
+from .support import Support, SupportModule, padded_range, return_range
 
 __all__ = [
     "SupportGrower",
@@ -99,75 +99,50 @@ class SupportGrowth:
 # --------------------------------------------------------------------------------------------
 
 
-def _support_tensor(module: nn.Module) -> tuple[str, Tensor]:
-    """The buffer that defines ``module``'s bins: ``("edges", e)`` or ``("centers", c)``."""
-    if isinstance(module, HLGaussLoss):
-        return "edges", module.edges
-    centers = getattr(module, "centers", None)
-    if not isinstance(centers, Tensor):
-        raise TypeError(f"{type(module).__name__} holds no support (no 'centers' buffer)")
-    return "centers", centers
+def _support_of(module: nn.Module, name: str) -> Support:
+    support = getattr(module, "support", None)
+    if not isinstance(support, Support):
+        raise TypeError(f"{name} ({type(module).__name__}) holds no hlgauss_torch.Support")
+    return support
 
 
-def _uniform_width(name: str, values: Tensor, side: str) -> float:
-    """The bins' common width; raises when they are not uniform (to float rounding)."""
-    v = values.detach().to("cpu", torch.float64)
-    widths = v[1:] - v[:-1]
-    width = float(v[-1] - v[0]) / (v.numel() - 1)
-    # supports are built in float32 (a float64 copy of one keeps float32's rounding)
-    eps = torch.finfo(torch.float32).eps
-    if values.dtype.is_floating_point:
-        eps = max(eps, torch.finfo(values.dtype).eps)
-    tol = 8.0 * eps * float(v.abs().max())
-    if float((widths - width).abs().max()) > tol:
+def _spacing(support: Support) -> float:
+    """The support's bin width; raises for a non-uniform support, naming the way out."""
+    if support.spacing is None:
+        w = support.widths
         raise ValueError(
-            f"cannot grow the support {side}: its {name} are not uniform (bin widths from "
-            f"{float(widths.min()):.6g} to {float(widths.max()):.6g}), and growth appends bins "
-            "of the support's one bin width. Build the loss on a uniform support "
-            "(min_value, max_value, num_bins) to grow it, or build a wider non-uniform one"
+            f"cannot grow a non-uniform support (bin widths from {float(w.min()):.6g} to "
+            f"{float(w.max()):.6g}): growth appends bins of the support's one width. Build the "
+            "loss on a uniform support (min_value, max_value, num_bins) to grow it, or build a "
+            f"wider non-uniform one explicitly (Support.from_{support.kind}(...))"
         )
-    return width
+    return support.spacing
 
 
-def _grown_values(values: Tensor, width: float, below: int, above: int) -> Tensor:
-    """``values`` with ``below`` / ``above`` new entries ``width`` apart at its ends.
-
-    The old entries keep their exact values; the new ones are computed in float64 from the
-    ends and rounded once to the buffer's dtype.
-    """
-    lo, hi = float(values[0]), float(values[-1])
-    steps_lo = torch.arange(below, 0, -1, dtype=torch.float64)
-    steps_hi = torch.arange(1, above + 1, dtype=torch.float64)
-    new_lo = (lo - width * steps_lo).to(values.dtype).to(values.device)
-    new_hi = (hi + width * steps_hi).to(values.dtype).to(values.device)
-    return torch.cat([new_lo, values.detach(), new_hi])
+def _grown(support: Support, below: int, above: int) -> Support:
+    """``support.grow(below, above)`` (a non-uniform support raises first)."""
+    _spacing(support)
+    return support.grow(below=below, above=above)
 
 
-def _set_support(module: nn.Module, name: str, values: Tensor) -> None:
-    """Replaces ``module``'s support buffers (``edges`` and/or ``centers``) by new tensors.
-
-    ``values`` are the new edges (``name == "edges"``) or centres, in the loss's dtype; a
-    holder's centres keep their own dtype.
-    """
-    old_centers: Tensor = module.get_buffer("centers")
-    centers = bin_centers(values) if name == "edges" else values
-    if name == "edges":
-        module.edges = values.clone()
-    if isinstance(module, CategoricalHead):
-        module.num_bins = int(centers.numel())
-    module.centers = centers.to(old_centers.dtype).clone()
+def _holder_support(holder: nn.Module, grown: Support) -> Support:
+    """The grown support for a holder of ``loss_support`` (its own kind: edges or centres)."""
+    own = _support_of(holder, "a copy")
+    if own.kind == grown.kind:
+        return grown
+    return Support.from_centers(grown.centers)  # a holder of centres beside HL-Gauss's edges
 
 
-def _check_same_support(holder: nn.Module, loss: nn.Module) -> None:
+def _check_same_support(holder: nn.Module, loss_support: Support, i: int) -> None:
     """Raises unless ``holder`` (a copy) holds the loss's bins: its edges, or its centres."""
-    name, values = _support_tensor(holder)
-    own_name, own = _support_tensor(loss)
-    if name != own_name:  # a holder of centres beside an HL-Gauss loss: its bin centres
-        own = _support_tensor(loss)[1] if own_name == "centers" else bin_centers(own)
-    if values.shape != own.shape or not torch.equal(values.detach().cpu(), own.detach().cpu()):
+    own = _support_of(holder, f"copies[{i}]")
+    same = own == loss_support or (
+        own.kind == "centers" and torch.equal(own.centers, loss_support.centers)
+    )
+    if not same:
         raise ValueError(
-            f"copies hold a {type(holder).__name__} on other bins than the loss's: a support "
-            "holder in copies must have the loss's edges or centres"
+            f"copies[{i}] is a {type(holder).__name__} on other bins ({own}) than the loss "
+            f"({loss_support}): a support holder in copies must have the loss's edges or centres"
         )
 
 
@@ -202,25 +177,27 @@ def bins_to_cover(
         >>> bins_to_cover(loss_fn, -0.5, 12.0, margin=1, max_bins=12)
         (0, 2)
     """
-    name, values = _support_tensor(loss)
+    support = _support_of(loss, "loss")
     for arg, v in (("low", low), ("high", high)):
         if isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(v):
             raise ValueError(f"{arg} must be a finite number, got {v!r}")
     if low > high:
         raise ValueError(f"low must be <= high, got low={low}, high={high}")
     _check_count("margin", margin)
-    k = int(values.numel()) - (1 if name == "edges" else 0)
+    k = support.num_bins
     if max_bins is not None and _check_count("max_bins", max_bins) < k:
         raise ValueError(
             f"max_bins={max_bins} is below the support's {k} bins: the cap must be at least "
             "the number of bins the support starts with"
         )
-    lo, hi = float(values[0]), float(values[-1])
+    lo, hi = support.min_value, support.max_value
     below = above = 0
-    if low < lo:
-        below = math.ceil((lo - low) / _uniform_width(name, values, "below")) + margin
-    if high > hi:
-        above = math.ceil((high - hi) / _uniform_width(name, values, "above")) + margin
+    if low < lo or high > hi:
+        width = _spacing(support)
+        if low < lo:
+            below = math.ceil((lo - low) / width) + margin
+        if high > hi:
+            above = math.ceil((high - hi) / width) + margin
     room = math.inf if max_bins is None else max_bins - k
     if below + above > room:
         cut_below = int(room * below // (below + above))
@@ -303,7 +280,7 @@ def _linear_of(layer: nn.Module, name: str) -> nn.Linear:
 
 def _outputs_of(layer: nn.Module, loss: nn.Module, n_outputs: int | None, name: str) -> int:
     """How many groups of ``K`` logits ``layer`` outputs; raises when it does not fit ``loss``."""
-    k = int(_support_tensor(loss)[1].numel()) - (1 if isinstance(loss, HLGaussLoss) else 0)
+    k = _support_of(loss, "loss").num_bins
     linear = _linear_of(layer, name)
     width = linear.out_features
     if isinstance(layer, CategoricalHead):
@@ -476,18 +453,22 @@ def _swap_in_optimizer(
 
 def _split_copies(
     copies: Iterable[nn.Module], layer: nn.Module, loss: nn.Module, linear: nn.Linear
-) -> tuple[list[nn.Linear], list[nn.Module], list[CategoricalHead]]:
-    """Sorts ``copies`` into layers (grown like ``layer``) and support holders."""
+) -> tuple[list[nn.Linear], list[tuple[int, SupportModule]]]:
+    """Sorts ``copies`` into layers (grown like ``layer``) and support holders (numbered).
+
+    A :class:`~hlgauss_torch.CategoricalHead` is both: its linear layer grows, its support
+    follows the loss's.
+    """
     layers: list[nn.Linear] = []
-    holders: list[nn.Module] = []
-    heads: list[CategoricalHead] = []
+    holders: list[tuple[int, SupportModule]] = []
     seen = {id(layer), id(loss), id(linear)}
     for i, copy in enumerate(copies):
         if id(copy) in seen:
             raise ValueError(f"copies[{i}] is the layer, the loss or another copy already given")
         seen.add(id(copy))
+        if isinstance(copy, (*_LOSSES, CategoricalProjection, CategoricalHead)):
+            holders.append((i, copy))
         if isinstance(copy, (*_LOSSES, CategoricalProjection)):
-            holders.append(copy)
             continue
         other = _linear_of(copy, f"copies[{i}]")
         if id(other) in seen and other is not copy:
@@ -501,12 +482,8 @@ def _split_copies(
             )
         if (other.bias is None) != (linear.bias is None):
             raise ValueError(f"copies[{i}] and the layer differ in having a bias")
-        if isinstance(copy, CategoricalHead):
-            if not isinstance(layer, CategoricalHead) or copy.n_outputs != layer.n_outputs:
-                raise ValueError(f"copies[{i}] is a head of another layout than the layer")
-            heads.append(copy)
         layers.append(other)
-    return layers, holders, heads
+    return layers, holders
 
 
 @torch.no_grad()
@@ -597,37 +574,31 @@ def grow_support(
             "the layer has no bias: the new rows need one to start below the old logits; "
             "build the last layer with bias=True"
         )
-    copy_layers, holders, heads = _split_copies(copies, layer, loss, linear)
-    name, values = _support_tensor(loss)
-    for holder in holders:
-        _check_same_support(holder, loss)
-    k = int(values.numel()) - (1 if name == "edges" else 0)
-    n_new = below + above
-    if n_new == 0:
-        return SupportGrowth(0, 0, k, float(values[0]), float(values[-1]), ())
-    width = _uniform_width(name, values, "below" if below else "above")
+    copy_layers, holders = _split_copies(copies, layer, loss, linear)
+    support = loss.support
+    for i, holder in holders:
+        _check_same_support(holder, support, i)
+    k = support.num_bins
+    if below + above == 0:
+        return SupportGrowth(0, 0, k, support.min_value, support.max_value, ())
+    grown = _grown(support, below, above)
     optimizers = list(optimizers)
     for opt in optimizers:
         for lin in (linear, *copy_layers):
             _check_state(opt, lin.weight)
             _check_state(opt, lin.bias)
-    bias = _new_bias(new_bias, [linear, *copy_layers], logits, max_prob, groups, k, n_new)
+    bias = _new_bias(new_bias, [linear, *copy_layers], logits, max_prob, groups, k, below + above)
 
     # every check passed: from here on nothing raises
-    grown = _grown_values(values, width, below, above)
-    grown_centers = bin_centers(grown) if name == "edges" else grown
-    for holder in (loss, *holders):
-        if isinstance(holder, HLGaussLoss):
-            _set_support(holder, "edges", grown)
-        else:
-            _set_support(holder, "centers", grown_centers)
+    loss.support = grown
+    for _, holder in holders:
+        holder.support = _holder_support(holder, grown)
     if isinstance(layer, CategoricalHead):
-        for head in (layer, *heads):
-            _set_support(head, "centers", grown_centers)
+        layer.support = grown
     for lin in (linear, *copy_layers):
         _grow_linear(lin, optimizers, groups, k, below, above, bias)
     return SupportGrowth(
-        below, above, k + n_new, float(grown[0]), float(grown[-1]), tuple(bias.tolist())
+        below, above, grown.num_bins, grown.min_value, grown.max_value, tuple(bias.tolist())
     )
 
 

@@ -710,12 +710,10 @@ def test_a_non_uniform_support_is_refused(side: str) -> None:
     loss = HLGaussLoss(edges=[0.0, 1.0, 2.0, 4.0, 8.0])
     layer = nn.Linear(IN, 4)
     edges, weight = loss.edges.clone(), layer.weight
-    with pytest.raises(
-        ValueError, match=f"cannot grow the support {side}: its edges are not uniform"
-    ):
+    with pytest.raises(ValueError, match="cannot grow a non-uniform support"):
         grow_support(loss, layer, **{side: 1})
     _unchanged(loss, layer, edges, weight)
-    with pytest.raises(ValueError, match="centers are not uniform"):
+    with pytest.raises(ValueError, match=r"Support\.from_centers"):
         grow_support(TwoHotLoss(centers=[0.0, 1.0, 3.0]), nn.Linear(IN, 3), above=1)
 
 
@@ -733,7 +731,7 @@ def test_other_bad_input_is_refused_before_anything_changes() -> None:
         grow_support(loss, layer, above=1, copies=[nn.Linear(IN, K)])
     with pytest.raises(ValueError, match="copies\\[0\\] is the layer"):
         grow_support(loss, layer, above=1, copies=[layer])
-    with pytest.raises(ValueError, match="on other bins than the loss's"):
+    with pytest.raises(ValueError, match=r"copies\[0\] is a CategoricalProjection on other bins"):
         grow_support(loss, layer, above=1, copies=[CategoricalProjection(0.0, 1.0, K)])
     with pytest.raises(ValueError, match="max_prob must be in"):
         grow_support(loss, layer, above=1, max_prob=0.0)
