@@ -7,6 +7,7 @@ needs only torch and numpy; the Stable-Baselines3 integration is :mod:`hlgauss_t
 """
 
 from . import functional, support, transforms
+from .growth import grow_support
 from .heads import CategoricalHead, init_categorical_bias_
 from .losses import C51Loss, CategoricalProjection, HLGaussLoss, TwoHotLoss
 from .support import Support, padded_range, return_range, transformed_edges
@@ -25,6 +26,7 @@ __all__ = [
     "TwoHotLoss",
     "__version__",
     "functional",
+    "grow_support",
     "h_inverse",
     "h_transform",
     "init_categorical_bias_",

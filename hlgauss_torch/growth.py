@@ -84,6 +84,13 @@ class SupportGrowth:
         max_value: The support's upper end after growth.
         new_bias: The new rows' bias, one number per output (``(n_outputs,)``); pass it as
             ``new_bias=`` to grow another model identically.
+
+    Examples:
+        >>> from torch import nn
+        >>> from hlgauss_torch import TwoHotLoss
+        >>> g = grow_support(TwoHotLoss(0.0, 10.0, 11), nn.Linear(8, 11), below=2, new_bias=-30.0)
+        >>> g.num_bins, g.min_value, g.new_bias
+        (13, -2.0, (-30.0,))
     """
 
     below: int
