@@ -86,6 +86,8 @@ VARIANTS: dict[str, tuple[str, str, dict[str, Any]]] = {
 }
 # the default every variant of a loss is compared with
 BASELINE = {"mse": "mse", "hl_gauss": "hl_gauss", "mse_categorical": "hl_gauss", "c51": "c51"}
+#: each loss's step from 1e-3 to 3e-3, where HL-Gauss kept gaining and MSE did not
+EXTRA_PAIRS = (("hl_gauss_lr3e-3", "hl_gauss_lr1e-3"), ("mse_lr3e-3", "mse_lr1e-3"))
 
 
 Spec = tuple[str, str, dict[str, Any]]
@@ -756,6 +758,7 @@ def main(argv: list[str] | None = None) -> None:
         "Why HL-Gauss loses at small scale: one-factor diagnosis (MinAtar, DQN)",
         argv,
         shown=("mse", "hl_gauss", "mse_categorical", "c51", "hl_gauss_lr1e-3", "mse_lr1e-3"),
+        extra_pairs=EXTRA_PAIRS,
     )
 
 
