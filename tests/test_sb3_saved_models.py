@@ -96,3 +96,18 @@ def test_set_parameters_refuses_another_supports_networks() -> None:
     with pytest.raises(RuntimeError, match=REFUSED):
         target.set_parameters(source.get_parameters())
     target.set_parameters(dqn("hl_gauss", seed=1).get_parameters())  # the same support loads
+
+
+@pytest.mark.parametrize("name", list(MODELS))
+def test_a_saved_policy_loads_on_its_support(name: str, tmp_path: Path) -> None:
+    make, _ = MODELS[name]
+    policy = make().policy
+    policy.save(tmp_path / "policy.pth")
+    loaded = type(policy).load(tmp_path / "policy.pth")
+    obs = th.as_tensor(np.stack([policy.observation_space.sample() for _ in range(8)]))
+    np.testing.assert_array_equal(
+        loaded.predict(obs.numpy(), deterministic=True)[0],
+        policy.predict(obs.numpy(), deterministic=True)[0],
+    )
+    for key, value in policy.state_dict().items():
+        assert th.equal(loaded.state_dict()[key], value), key

@@ -2,8 +2,9 @@
 
 An algorithm resolves ``v_min``, ``v_max`` and ``num_bins`` (given to it or, rl-zoo3 style, in
 ``policy_kwargs``) and builds its loss with :func:`make_loss`, which validates them once. The
-loss owns the support: the algorithm hands the loss's centres to the policy it builds, and
-checks that networks it loads were trained on the same support.
+loss owns the support (``loss.support``, a :class:`~hlgauss_torch.Support`): the algorithm hands
+it to the policy it builds, whose heads share it, and checks that networks it loads were
+trained on the same support.
 """
 
 from __future__ import annotations
@@ -163,8 +164,8 @@ class CategoricalAlgorithm:
     """What ``HLGaussDQN``, ``HLGaussPPO`` and ``HLGaussSAC`` share about their support.
 
     ``_setup_model`` builds the loss from the saved hyper-parameters (:meth:`_make_loss`),
-    then the policy with the loss's centres (the one place they reach the networks), then
-    the out-of-support record. :meth:`set_parameters` (which ``load`` calls) refuses
+    then the policy on the loss's support (the one place it reaches the networks), then the
+    out-of-support record. :meth:`set_parameters` (which ``load`` calls) refuses
     networks saved on another support.
     """
 
@@ -194,8 +195,9 @@ class CategoricalAlgorithm:
         self._loss_fn = self._make_loss()
         kwargs = self.policy_kwargs
         if self._loss_fn is not None:
-            # the policy's heads get the loss's centres; they are not saved as policy_kwargs
-            self.policy_kwargs = {**kwargs, "centers": self._loss_fn.centers}
+            # the policy's heads get the loss's support itself (validated once, by the loss);
+            # it is not saved among the policy_kwargs
+            self.policy_kwargs = {**kwargs, "centers": self._loss_fn.support}
         try:
             super()._setup_model()  # type: ignore[misc]
         finally:

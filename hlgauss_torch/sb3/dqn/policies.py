@@ -32,6 +32,7 @@ from stable_baselines3.dqn.policies import DQNPolicy, QNetwork
 from torch import nn
 
 from ...heads import CategoricalHead
+from ...support import Support
 from ..common.torch_layers import MinAtarCNN, default_cnn_extractor
 
 __all__ = [
@@ -58,8 +59,8 @@ class CategoricalQNetwork(QNetwork):
         net_arch: Hidden layer sizes (default ``[64, 64]``).
         activation_fn: Activation function.
         normalize_images: Whether to divide uint8 images by 255.
-        centers: ``(K,)`` bin centres (value units) of the loss that trains the network,
-            e.g. ``loss.centers``.
+        centers: The support of the loss that trains the network, ``loss.support`` (a
+            :class:`~hlgauss_torch.Support`), or its ``(K,)`` bin centres (value units).
 
     Examples:
         >>> import torch
@@ -90,7 +91,7 @@ class CategoricalQNetwork(QNetwork):
         activation_fn: type[nn.Module] = nn.ReLU,
         normalize_images: bool = True,
         *,
-        centers: th.Tensor,
+        centers: Support | th.Tensor,
     ) -> None:
         """Follows stable-baselines3 2.9.2's ``QNetwork.__init__``, ending in the head."""
         super().__init__(
@@ -138,7 +139,7 @@ class CategoricalDQNPolicy(DQNPolicy):
     Accepts every argument of SB3's ``DQNPolicy`` plus ``centers``: given, the Q-networks
     are :class:`CategoricalQNetwork` on them; ``None``, they are SB3's own ``QNetwork`` (what
     :class:`~hlgauss_torch.sb3.HLGaussDQN` trains with ``loss="huber"`` or ``"mse"``).
-    ``HLGaussDQN`` passes its loss's centres; give it the support as ``v_min``, ``v_max``
+    ``HLGaussDQN`` passes its loss's support; give it the support as ``v_min``, ``v_max``
     and ``num_bins``, as arguments or in ``policy_kwargs`` (rl-zoo3 style).
 
     Args:
@@ -153,8 +154,8 @@ class CategoricalDQNPolicy(DQNPolicy):
         normalize_images: Whether to divide uint8 images by 255.
         optimizer_class: Optimizer (default Adam).
         optimizer_kwargs: Its keyword arguments, without the learning rate.
-        centers: ``(K,)`` bin centres of the loss that trains the networks, or ``None`` for
-            SB3's scalar Q-network.
+        centers: The support of the loss that trains the networks (``loss.support``, or its
+            ``(K,)`` bin centres), or ``None`` for SB3's scalar Q-network.
 
     Examples:
         >>> import torch
@@ -189,7 +190,7 @@ class CategoricalDQNPolicy(DQNPolicy):
         normalize_images: bool = True,
         optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
         optimizer_kwargs: dict[str, Any] | None = None,
-        centers: th.Tensor | None = None,
+        centers: Support | th.Tensor | None = None,
     ) -> None:
         self.centers = centers  # read by make_q_net(), which DQNPolicy.__init__ calls
         if net_arch is None and features_extractor_class is MinAtarCNN:

@@ -21,6 +21,7 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, Combine
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 
 from ...heads import CategoricalHead
+from ...support import Support
 from ..common.torch_layers import MinAtarCNN, default_cnn_extractor
 
 __all__ = [
@@ -44,9 +45,9 @@ class CategoricalActorCriticPolicy(ActorCriticPolicy):
     plus:
 
     Args:
-        centers: ``(K,)`` bin centres of the loss that trains the critic, e.g.
-            ``HLGaussLoss(...).centers``; :class:`~hlgauss_torch.sb3.HLGaussPPO` passes its
-            loss's.
+        centers: The support of the loss that trains the critic, ``loss.support`` (a
+            :class:`~hlgauss_torch.Support`), or its ``(K,)`` bin centres;
+            :class:`~hlgauss_torch.sb3.HLGaussPPO` passes its loss's support.
 
     With ``ortho_init=True`` (default) the value head gets an orthogonal initialisation with
     gain 0.01, as SB3 gives the action head: the initial value distribution is close to
@@ -81,7 +82,7 @@ class CategoricalActorCriticPolicy(ActorCriticPolicy):
         action_space: spaces.Space,
         lr_schedule: Schedule,
         *,
-        centers: th.Tensor,
+        centers: Support | th.Tensor,
         **kwargs: Any,
     ) -> None:
         self.centers = centers  # read by _build(), which ActorCriticPolicy.__init__ calls

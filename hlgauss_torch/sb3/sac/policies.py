@@ -23,6 +23,7 @@ from stable_baselines3.sac.policies import SACPolicy
 from torch import nn
 
 from ...heads import CategoricalHead
+from ...support import Support
 from ..common.torch_layers import default_cnn_extractor
 
 __all__ = [
@@ -47,8 +48,8 @@ class CategoricalContinuousCritic(ContinuousCritic):
     ``share_features_extractor`` are as in SB3's ``ContinuousCritic``.
 
     Args:
-        centers: ``(K,)`` bin centres of the loss that trains the critics, e.g.
-            ``HLGaussLoss(...).centers``.
+        centers: The support of the loss that trains the critics, ``loss.support`` (a
+            :class:`~hlgauss_torch.Support`), or its ``(K,)`` bin centres.
 
     Examples:
         >>> import torch
@@ -81,7 +82,7 @@ class CategoricalContinuousCritic(ContinuousCritic):
         n_critics: int = 2,
         share_features_extractor: bool = True,
         *,
-        centers: th.Tensor,
+        centers: Support | th.Tensor,
     ) -> None:
         """Follows stable-baselines3 2.9.2's ``ContinuousCritic.__init__``, ending in heads."""
         super().__init__(
@@ -141,9 +142,9 @@ class CategoricalSACPolicy(SACPolicy):
     """SB3's ``SACPolicy`` with :class:`CategoricalContinuousCritic` critics.
 
     Accepts every argument of SB3's ``SACPolicy`` (by keyword after ``lr_schedule``) plus
-    ``centers``, the ``(K,)`` bin centres of the loss that trains the critics
-    (:class:`~hlgauss_torch.sb3.HLGaussSAC` passes its loss's). The critic optimizer covers
-    the new heads.
+    ``centers``, the support of the loss that trains the critics (``loss.support``, or its
+    ``(K,)`` bin centres; :class:`~hlgauss_torch.sb3.HLGaussSAC` passes its loss's support).
+    The critic optimizer covers the new heads.
 
     Examples:
         >>> import torch
@@ -173,7 +174,7 @@ class CategoricalSACPolicy(SACPolicy):
         action_space: spaces.Box,
         lr_schedule: Schedule,
         *,
-        centers: th.Tensor,
+        centers: Support | th.Tensor,
         **kwargs: Any,
     ) -> None:
         self.centers = centers  # read by make_critic(), which SACPolicy.__init__ calls
