@@ -20,19 +20,20 @@ Run: ``python -m benchmarks.cartpole_settle``: writes ``results/cartpole_settle.
 from __future__ import annotations
 
 import argparse
-import json
 from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
-from benchmarks._common import RESULTS, RawStore
+from benchmarks._common import RawStore, write_outputs
 from benchmarks.stats import probability_of_improvement
 
 CAP = 500.0
 WINDOW = 5_000
 FINAL_WINDOWS = 2
 REPS = 10_000
+#: seeds a variant of the settled comparison
+SEEDS = 10
 RATES: dict[str, dict[float, str]] = {
     "mse": {2.5e-4: "mse", 1e-3: "mse_lr1e-3", 3e-3: "mse_lr3e-3"},
     "hl_gauss": {2.5e-4: "hl_gauss", 1e-3: "hl_gauss_lr1e-3", 3e-3: "hl_gauss_lr3e-3"},
@@ -54,13 +55,13 @@ def _values(records: Sequence[dict[str, Any]], variant: str, key: str) -> np.nda
 
 
 def ratio_ci(x: np.ndarray, y: np.ndarray, reps: int, seed: int = 0) -> list[float]:
-    """``mean x / mean y - 1`` in percent, with a 95 % bootstrap interval."""
+    """``mean x / mean y - 1`` (a fraction), with a 95 % bootstrap interval."""
     rng = np.random.default_rng(seed)
     bx = x[rng.integers(0, x.size, (reps, x.size))].mean(1)
     by = y[rng.integers(0, y.size, (reps, y.size))].mean(1)
-    boots = 100.0 * (bx / by - 1.0)
+    boots = bx / by - 1.0
     low, high = np.quantile(boots, [0.025, 0.975])
-    return [float(100.0 * (x.mean() / y.mean() - 1.0)), float(low), float(high)]
+    return [float(x.mean() / y.mean() - 1.0), float(low), float(high)]
 
 
 def collapse(record: dict[str, Any]) -> dict[str, Any] | None:
@@ -123,8 +124,8 @@ def settle(records: Sequence[dict[str, Any]], reps: int = REPS) -> dict[str, Any
     out: dict[str, Any] = {
         "best": best,
         "hl_gauss_vs_mse": {
-            "area_pct": ratio_ci(h_area, m_area, reps),
-            "final_pct": ratio_ci(h_fin, m_fin, reps),
+            "area": ratio_ci(h_area, m_area, reps),
+            "final": ratio_ci(h_fin, m_fin, reps),
             "p_area": probability_of_improvement(h_area[:, None], m_area[:, None]),
             "seeds_ahead_area": int(sum(a > b for a, b in zip(h_area, m_area))),
             "seeds": [int(h_area.size), int(m_area.size)],
@@ -138,8 +139,8 @@ def settle(records: Sequence[dict[str, Any]], reps: int = REPS) -> dict[str, Any
         if a.size:
             out["on_top_of_best"][name] = {
                 "variant": v,
-                "area_pct": ratio_ci(a, h_area, reps),
-                "final_pct": ratio_ci(_values(records, v, "final"), h_fin, reps),
+                "area": ratio_ci(a, h_area, reps),
+                "final": ratio_ci(_values(records, v, "final"), h_fin, reps),
                 "seeds": int(a.size),
             }
     variants = sorted(
@@ -173,7 +174,8 @@ def settle(records: Sequence[dict[str, Any]], reps: int = REPS) -> dict[str, Any
 
 
 def _ci(t: Sequence[float]) -> str:
-    return f"{t[0]:+.0f} % [{t[1]:+.0f} %, {t[2]:+.0f} %]"
+    a, b, c = (100.0 * v for v in t)
+    return f"{a:+.0f} % [{b:+.0f} %, {c:+.0f} %]"
 
 
 def report(res: dict[str, Any]) -> str:
@@ -191,15 +193,15 @@ def report(res: dict[str, Any]) -> str:
     c = res["hl_gauss_vs_mse"]
     lines += [
         "",
-        f"HL-Gauss at its best against MSE at its best: area {_ci(c['area_pct'])}, final "
-        f"(last {FINAL_WINDOWS} windows) {_ci(c['final_pct'])}, P(HL-Gauss > MSE) on area "
+        f"HL-Gauss at its best against MSE at its best: area {_ci(c['area'])}, final "
+        f"(last {FINAL_WINDOWS} windows) {_ci(c['final'])}, P(HL-Gauss > MSE) on area "
         f"{c['p_area']:.2f}, {c['seeds_ahead_area']}/{c['seeds'][0]} seeds ahead (seed by seed).",
         "",
     ]
     for name, d in res["on_top_of_best"].items():
         lines.append(
-            f"- On top of HL-Gauss's best rate, {name}: area {_ci(d['area_pct'])},"
-            f" final {_ci(d['final_pct'])} ({d['seeds']} seeds)"
+            f"- On top of HL-Gauss's best rate, {name}: area {_ci(d['area'])},"
+            f" final {_ci(d['final'])} ({d['seeds']} seeds)"
         )
     lines += [
         "",
@@ -221,9 +223,23 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--reps", type=int, default=REPS)
     args = ap.parse_args(argv)
-    res = settle(RawStore("rl_diagnose_cartpole", False).load_all(), args.reps)
-    (RESULTS / "cartpole_settle.json").write_text(json.dumps(res, indent=1))
-    (RESULTS / "cartpole_settle.md").write_text(report(res))
+    store = RawStore("rl_diagnose_cartpole", False)
+    records = store.load_all()
+    res = settle(records, args.reps)
+    plan = [
+        (v, s)
+        for s in range(SEEDS)
+        for v in sorted({*(v for r in RATES.values() for v in r.values()), *ON_TOP[1e-3].values()})
+    ]
+    have = {(r["variant"], r["seed"]) for r in records}
+    payload = {
+        "script": "benchmarks/cartpole_settle.py",
+        "command": "python -m benchmarks.cartpole_settle",
+        "plan": {"planned": len(plan), "done": sum(p in have for p in plan)},
+        "source": {"sweep": "rl_diagnose_cartpole", "runs_file": store.write_runs()},
+        "summary": res,
+    }
+    write_outputs("cartpole_settle", False, payload, report(res))
     print(report(res))
 
 

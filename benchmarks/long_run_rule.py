@@ -156,7 +156,7 @@ def decide(
     fin = bootstrap(log_ratio, hf, mf, reps)
 
     def pct(t: tuple[float, float, float]) -> list[float]:
-        return [100.0 * (math.exp(v) - 1.0) for v in t]
+        return [math.exp(v) - 1.0 for v in t]
 
     checks = {
         "bracketed": all(b["bracketed"] for b in best.values()),
@@ -170,9 +170,9 @@ def decide(
         "per_game": per_game,
         "largest_game": games[largest],
         "p_area": list(p),
-        "area_geomean_pct": pct(geo),
-        "area_geomean_without_largest_pct": pct(geo_wo),
-        "final_geomean_pct": pct(fin),
+        "area_geomean": pct(geo),
+        "area_geomean_without_largest": pct(geo_wo),
+        "final_geomean": pct(fin),
         "checks": checks,
         "recommend_hl_gauss": all(checks.values()),
         "bootstrap_reps": reps,
@@ -181,7 +181,8 @@ def decide(
 
 def _fmt(t: Sequence[float], unit: str = " %", signed: bool = True) -> str:
     f = "{:+.0f}" if signed else "{:.2f}"
-    return f"{f.format(t[0])}{unit} [{f.format(t[1])}{unit}, {f.format(t[2])}{unit}]"
+    v = [100.0 * x for x in t] if signed else list(t)
+    return f"{f.format(v[0])}{unit} [{f.format(v[1])}{unit}, {f.format(v[2])}{unit}]"
 
 
 def report(result: dict[str, Any]) -> str:
@@ -214,12 +215,12 @@ def report(result: dict[str, Any]) -> str:
         "",
         f"1. P(HL-Gauss > MSE) on area: {_fmt(result['p_area'], '', signed=False)}"
         f" -> {'met' if c['p_interval_above_half'] else 'not met'}",
-        f"2. Area, geometric mean of per-game ratios: {_fmt(result['area_geomean_pct'])};"
+        f"2. Area, geometric mean of per-game ratios: {_fmt(result['area_geomean'])};"
         f" without {result['largest_game'].split('/')[-1]}: "
-        f"{_fmt(result['area_geomean_without_largest_pct'])}"
+        f"{_fmt(result['area_geomean_without_largest'])}"
         f" -> {'met' if c['without_largest_above_zero'] else 'not met'}",
         f"3. Final measure (last {FINAL_WINDOWS} windows), geometric mean ratio: "
-        f"{_fmt(result['final_geomean_pct'])} -> {'met' if c['final_not_worse'] else 'not met'}",
+        f"{_fmt(result['final_geomean'])} -> {'met' if c['final_not_worse'] else 'not met'}",
         f"- Both best rates bracketed: {'yes' if c['bracketed'] else 'no'}",
         "",
         "**Verdict: "

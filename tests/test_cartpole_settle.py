@@ -51,5 +51,5 @@ def test_best_rate_and_comparison() -> None:
     res = settle(recs, reps=200)
     assert res["best"]["hl_gauss"]["best_variant"] == "hl_gauss_lr1e-3"
     assert res["best"]["mse"]["bracketed"]
-    assert abs(res["hl_gauss_vs_mse"]["area_pct"][0] - 10.0) < 1e-9
+    assert abs(res["hl_gauss_vs_mse"]["area"][0] - 0.1) < 1e-9
     assert res["hl_gauss_vs_mse"]["p_area"] == 1.0

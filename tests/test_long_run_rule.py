@@ -46,10 +46,8 @@ def test_clear_win_is_recommended() -> None:
     assert res["compared"] == {"hl_gauss": "hl_gauss_lr1e-3", "mse": "mse"}
     assert res["p_area"][0] == 1.0
     # geometric mean of 1.2, 1.3, 1.25 and, without the largest (g2), of 1.2 and 1.25
-    assert res["area_geomean_pct"][0] == pytest.approx(100 * ((1.2 * 1.3 * 1.25) ** (1 / 3) - 1))
-    assert res["area_geomean_without_largest_pct"][0] == pytest.approx(
-        100 * (math.sqrt(1.2 * 1.25) - 1)
-    )
+    assert res["area_geomean"][0] == pytest.approx((1.2 * 1.3 * 1.25) ** (1 / 3) - 1)
+    assert res["area_geomean_without_largest"][0] == pytest.approx(math.sqrt(1.2 * 1.25) - 1)
     assert res["recommend_hl_gauss"]
     assert "HL-Gauss is recommended" in report(res)
 
