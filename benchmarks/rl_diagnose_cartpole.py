@@ -1,8 +1,9 @@
 """The single-file CartPole DQN where swapping in HL-Gauss made a new user's agent worse.
 
-The agent is ``examples/05_plain_pytorch_dqn.py``'s ``train()`` (Adam 2.5e-4, batch 128, one
+The agent is ``examples/05_plain_pytorch_dqn.py``'s ``train()`` with Adam at 2.5e-4
+(``SCHEDULE``; the example's default is now 1e-3, the best rate found here), batch 128, one
 update every 10 steps, target copied every 500 steps, 50k steps, 10k-step warm-up, epsilon
-decayed over half the run), so what is measured here is exactly what that example ships. Each
+decayed over half the run. Each
 variant changes one setting for one loss; MSE gets the same learning-rate, Adam-eps and
 target-sync sweep as HL-Gauss. Two more variants combine the two settings that helped HL-Gauss
 most (learning rate 1e-3, sigma 2 or 4 bins) and are compared with MSE at its best learning
@@ -32,6 +33,9 @@ WINDOW = 5_000
 DIAG_EVERY = 1_000
 FULL_STEPS, QUICK_STEPS = 50_000, 2_000
 BOOTSTRAP_REPS = 10_000
+#: the schedule every variant starts from: the single-file agents' usual Adam step, which the
+#: example shipped with when a new user's agent got worse (its default is now the best rate)
+SCHEDULE: dict[str, Any] = {"learning_rate": 2.5e-4}
 
 VARIANTS: dict[str, tuple[str, str, dict[str, Any]]] = {
     "mse": ("mse", "default", {}),
@@ -102,7 +106,7 @@ def run_one(job: tuple[str, int, bool]) -> tuple[str, dict[str, Any]]:
     example = load_example()
     loss, _, overrides = VARIANTS[variant]
     steps = QUICK_STEPS if quick else FULL_STEPS
-    cfg = example.Config(loss=loss, seed=seed, total_steps=steps, **overrides)
+    cfg = example.Config(loss=loss, seed=seed, total_steps=steps, **(SCHEDULE | overrides))
     if quick:
         cfg.learning_starts = 500
     every = DIAG_EVERY if not quick else 200

@@ -1,10 +1,10 @@
 # %% [markdown]
 # # A single-file DQN in plain PyTorch, with `--loss mse|hl_gauss`
 #
-# A complete DQN on CartPole-v1 in the style of the widely copied single-file agents (Adam at
-# 2.5e-4, batch 128, one update every 10 steps, the target network copied every 500 steps,
-# epsilon decayed linearly over half the run). With `loss="hl_gauss"` three things differ
-# from the MSE agent, and nothing else:
+# A complete DQN on CartPole-v1 in the style of the widely copied single-file agents (Adam,
+# batch 128, one update every 10 steps, the target network copied every 500 steps, epsilon
+# decayed linearly over half the run), at Adam 1e-3, the best rate of both losses here. With
+# `loss="hl_gauss"` three things differ from the MSE agent, and nothing else:
 #
 # 1. the last layer outputs `num_actions * num_bins` logits instead of `num_actions` values;
 # 2. the Q-values are the expected values of those logits
@@ -18,14 +18,13 @@
 # notebook; `HLGAUSS_QUICK=1` shrinks it to a smoke test.
 # `benchmarks/rl_diagnose_cartpole.py` runs this same `train()` over seeds and settings.
 #
-# **Measured on this agent** (`benchmarks/README.md`, 5 seeds, 50k steps): with the settings
-# below HL-Gauss learns later than MSE, as a new user found (area -49 %). The cause is the
-# learning rate: the cross-entropy's gradient is bounded, so 2.5e-4, tuned for MSE, is too
-# small for it. At `learning_rate=1e-3`, the best of the same sweep for both losses, HL-Gauss
-# is level with MSE at 1e-3 (area -8 % [-26 %, +17 %]), not ahead. `sigma_ratio=2` to 4
-# also helps at 2.5e-4 (+59 % to +89 %) but adds nothing once the learning rate is raised;
-# `padded=True` (+21 % [-9 %, +51 %]), Adam eps 3.125e-4 and starting the head at 0 did not
-# help. `loss="mse_categorical"` (the same head, MSE on its expected value) learns like MSE.
+# **Measured on this agent** (`benchmarks/results/cartpole_settle.md`: 10 seeds, 50k steps,
+# each loss over Adam 2.5e-4, 1e-3 and 3e-3): both losses learn best at 1e-3, this file's
+# default (the single-file agents' usual 2.5e-4 is too small for the cross-entropy, whose
+# gradient is bounded, and for MSE too). There, each at its best, MSE learned faster than
+# HL-Gauss, and HL-Gauss often collapsed after reaching the 500-step cap; a wider sigma or a
+# padded support made the collapse rarer without a larger area. On this agent switching to
+# HL-Gauss does not pay; the README's "Switching" section says where it did.
 
 # %%
 import argparse
@@ -49,7 +48,7 @@ class Config:
     loss: str = "hl_gauss"  # "mse", "hl_gauss" or "mse_categorical" (MSE on the expected value)
     seed: int = 0
     total_steps: int = 50_000
-    learning_rate: float = 2.5e-4
+    learning_rate: float = 1e-3
     adam_eps: float = 1e-8
     batch_size: int = 128
     buffer_size: int = 10_000
