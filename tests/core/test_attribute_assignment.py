@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from _helpers import backend_independent
 
 from hlgauss_torch import HLGaussLoss, TwoHotLoss
 
@@ -55,6 +56,7 @@ def test_assigned_narrower_sigma_gives_the_loss_of_a_loss_built_with_it() -> Non
         torch.testing.assert_close(a, f, rtol=1e-6, atol=1e-6)
 
 
+@backend_independent
 @pytest.mark.parametrize("sigma", [-0.5, 0.0, float("nan"), float("inf"), 1e-45])
 def test_assigning_a_bad_sigma_raises_and_keeps_the_old_one(sigma: float) -> None:
     loss_fn = HLGaussLoss(-1.0, 1.0, 21)
@@ -64,12 +66,14 @@ def test_assigning_a_bad_sigma_raises_and_keeps_the_old_one(sigma: float) -> Non
     assert loss_fn.sigma == before
 
 
+@backend_independent
 def test_assigning_a_sigma_of_another_type_raises() -> None:
     loss_fn = HLGaussLoss(-1.0, 1.0, 21)
     with pytest.raises(TypeError, match="sigma must be a real number"):
         loss_fn.sigma = "0.1"  # type: ignore[assignment]
 
 
+@backend_independent
 @pytest.mark.parametrize(
     ("make", "name", "value"),
     [

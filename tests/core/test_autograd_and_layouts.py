@@ -14,6 +14,7 @@ from typing import Any
 
 import pytest
 import torch
+from _helpers import backend_independent
 from torch import Tensor
 
 from benchmarks._common import cpu_peak_bytes
@@ -273,6 +274,7 @@ def test_traced_readouts_and_losses_match_eager(rows: int) -> None:
         torch.testing.assert_close(gt, ge, msg=name)
 
 
+@backend_independent
 def test_the_losses_are_not_scriptable() -> None:
     """``torch.jit.script`` does not apply (the functions take Python objects): tracing does."""
     with pytest.raises(Exception):  # noqa: B017 - TorchScript's error types vary by release
@@ -345,6 +347,7 @@ def test_sum_over_a_million_logits_is_accurate(kind: str) -> None:
     assert abs(out / expected - 1) < 3e-7, float(out / expected - 1)
 
 
+@backend_independent
 def test_categorical_entropy_of_a_zero_probability_bin() -> None:
     logits = torch.tensor([[0.0, 0.0, -torch.inf]], requires_grad=True)
     h = F.categorical_entropy(logits)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from _helpers import backend_independent
 from _reference import c51_bracket_ref, c51_textbook_ref, cross_entropy_ref, softmax_ref
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -239,6 +240,7 @@ def test_no_gradient_and_dtype() -> None:
     assert proj.float()(q.half(), torch.zeros(4), 0.9, torch.zeros(4)).dtype == torch.float32
 
 
+@backend_independent
 def test_shape_errors() -> None:
     proj = CategoricalProjection(-5.0, 5.0, 21)
     q = torch.softmax(torch.randn(4, 21), -1)

@@ -13,6 +13,7 @@ from collections.abc import Callable
 
 import pytest
 import torch
+from _helpers import backend_independent
 from torch import Tensor, nn
 
 from hlgauss_torch import (
@@ -106,6 +107,7 @@ def _no_grad(f: Callable[[], Tensor]) -> Tensor:
         return f()
 
 
+@backend_independent
 @pytest.mark.parametrize("case", list(CASES))
 def test_module_left_on_another_device_raises_naming_the_fix(case: str) -> None:
     make, call = CASES[case]
@@ -115,6 +117,7 @@ def test_module_left_on_another_device_raises_naming_the_fix(case: str) -> None:
     assert "is on meta" in str(info.value) and "cpu" in str(info.value)
 
 
+@backend_independent
 @pytest.mark.parametrize("case", list(CASES))
 def test_inputs_on_another_device_than_the_module_raise_naming_the_fix(case: str) -> None:
     make, call = CASES[case]
@@ -129,6 +132,7 @@ def test_module_on_the_inputs_device_works(case: str) -> None:
     assert torch.isfinite(call(module, "cpu")).all()
 
 
+@backend_independent
 @pytest.mark.parametrize("loss_cls", [HLGaussLoss, TwoHotLoss])
 @pytest.mark.parametrize("name", ["target", "weight", "mask"])
 def test_target_weight_or_mask_on_another_device_than_the_logits_raise(
@@ -149,11 +153,13 @@ def test_target_weight_or_mask_on_another_device_than_the_logits_raise(
         loss_fn(torch.randn(32, K), inputs["target"], weight=inputs["weight"], mask=inputs["mask"])
 
 
+@backend_independent
 def test_c51_target_probs_on_another_device_than_the_logits_raise() -> None:
     with pytest.raises(RuntimeError, match=r"target_probs are on meta but logits are on cpu"):
         C51Loss(0.0, 100.0, K)(torch.randn(4, K), _probs(4, "meta"))
 
 
+@backend_independent
 @pytest.mark.parametrize("name", ["rewards", "discounts", "dones"])
 def test_projection_inputs_on_another_device_than_next_probs_raise(name: str) -> None:
     args = {"rewards": torch.ones(4), "discounts": torch.full((4,), 0.99), "dones": torch.zeros(4)}
@@ -168,6 +174,7 @@ def test_projection_inputs_on_another_device_than_next_probs_raise(name: str) ->
         )
 
 
+@backend_independent
 def test_a_zero_dim_cpu_tensor_goes_with_inputs_on_any_device() -> None:
     # as in PyTorch's own ops: a 0-d CPU tensor is a scalar, read on the host without a sync
     logits = torch.zeros(K, device="meta")

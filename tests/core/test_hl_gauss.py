@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from _helpers import backend_independent
 from _reference import cross_entropy_ref, hl_gauss_ref, softmax_ref
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -30,6 +31,7 @@ def _probs(loss: HLGaussLoss, y: float) -> np.ndarray:
 # ------------------------------------------------------------------------------------------
 
 
+@backend_independent
 @pytest.mark.parametrize(("lo", "hi", "k"), SUPPORTS)
 def test_probs_match_reference_inside_support(lo: float, hi: float, k: int) -> None:
     loss = HLGaussLoss(lo, hi, k)
@@ -43,6 +45,7 @@ def test_probs_match_reference_inside_support(lo: float, hi: float, k: int) -> N
         assert abs(p.sum() - 1.0) <= 1e-6
 
 
+@backend_independent
 @pytest.mark.parametrize(("lo", "hi", "k"), SUPPORTS)
 def test_probs_for_targets_on_every_edge(lo: float, hi: float, k: int) -> None:
     loss = HLGaussLoss(lo, hi, k)
@@ -61,6 +64,7 @@ def _extreme_targets(lo: float, hi: float, sigma: float) -> list[float]:
     return [*out, 1e30, -1e30, math.inf, -math.inf, 3.4e38, -3.4e38]
 
 
+@backend_independent
 @pytest.mark.parametrize("out_of_range", ["clip", "truncate"])
 @pytest.mark.parametrize(("lo", "hi", "k"), SUPPORTS)
 def test_probs_far_outside_are_a_distribution(
@@ -80,6 +84,7 @@ def test_probs_far_outside_are_a_distribution(
         np.testing.assert_allclose(row, ref, atol=2e-6, err_msg=f"y={y}")
 
 
+@backend_independent
 def test_clip_policy_is_the_distribution_of_the_end_value() -> None:
     loss = HLGaussLoss(-10.0, 10.0, 51)
     far = loss.transform_to_probs(torch.tensor([11.0, 1e30, math.inf, -11.0, -math.inf]))
@@ -89,6 +94,7 @@ def test_clip_policy_is_the_distribution_of_the_end_value() -> None:
     assert float(ends[0, -1]) == pytest.approx(math.erf(4 / 3 / math.sqrt(2)), abs=1e-6)
 
 
+@backend_independent
 def test_truncate_policy_tends_to_one_hot() -> None:
     loss = HLGaussLoss(-10.0, 10.0, 51, out_of_range="truncate")
     p = loss.transform_to_probs(torch.tensor([10.0 + 50 * loss.sigma, 1e30, math.inf, -1e30]))
@@ -129,6 +135,7 @@ def test_property_probs_always_a_distribution(
     np.testing.assert_allclose(ce.double().numpy(), ref, rtol=1e-5, atol=1e-5)
 
 
+@backend_independent
 @settings(max_examples=50, deadline=None)
 @given(
     dtype=st.sampled_from([torch.float16, torch.bfloat16, torch.float32, torch.float64]),
@@ -144,20 +151,27 @@ def test_property_probs_shape_and_dtype(dtype: torch.dtype, shape: list[int]) ->
 
 
 def test_custom_edges_match_reference() -> None:
+    # non-uniform edges without a transform: the Gaussian lives on the piecewise-linear map
+    # through the edges (bin i is [i, i + 1]), sigma in bins
     edges = [-3.0, -1.0, -0.5, 0.0, 0.1, 0.2, 1.0, 4.0]
     loss = HLGaussLoss(edges=edges, sigma=0.3)
     assert loss.num_bins == 7
     torch.testing.assert_close(
         loss.centers, torch.tensor(edges[:-1]) / 2 + torch.tensor(edges[1:]) / 2
     )
+    e = np.asarray(edges)
+    grid = np.arange(len(edges), dtype=np.float64)
     for y in [-5.0, -3.0, -0.7, 0.0, 0.15, 2.5, 4.0, 100.0]:
-        np.testing.assert_allclose(_probs(loss, y), hl_gauss_ref(y, edges, 0.3), atol=2e-6)
+        i = int(np.clip(np.searchsorted(e, y, side="right") - 1, 0, len(edges) - 2))
+        u = i + (y - e[i]) / (e[i + 1] - e[i])
+        np.testing.assert_allclose(_probs(loss, y), hl_gauss_ref(u, grid, 0.3), atol=2e-6)
         logits = torch.randn(1, 7)
         got = loss(logits, torch.tensor([y]))
-        ref = cross_entropy_ref(logits.numpy(), hl_gauss_ref(y, edges, 0.3)[None])
+        ref = cross_entropy_ref(logits.numpy(), hl_gauss_ref(u, grid, 0.3)[None])
         assert abs(got.item() - ref[0]) < 1e-5
 
 
+@backend_independent
 def test_default_sigma_is_three_quarters_of_a_bin() -> None:
     loss = HLGaussLoss(-10.0, 10.0, 51)
     assert loss.sigma == pytest.approx(0.75 * 20 / 51)
@@ -293,6 +307,7 @@ def test_nan_under_mask_is_not_an_error() -> None:
     assert torch.isfinite(out)
 
 
+@backend_independent
 def test_bad_policy_names_raise() -> None:
     with pytest.raises(ValueError, match="nan_policy"):
         HLGaussLoss(-1.0, 1.0, 5, nan_policy="zero")  # type: ignore[arg-type]
@@ -317,6 +332,7 @@ def test_readout_recovers_target_five_sigma_inside(lo: float, hi: float, k: int)
     assert (back2 - y).abs().max().item() <= 1e-4
 
 
+@backend_independent
 @pytest.mark.parametrize("out_of_range", ["clip", "truncate"])
 def test_readout_edge_bias_is_bounded_and_documented(out_of_range: str) -> None:
     loss = HLGaussLoss(-10.0, 10.0, 51, out_of_range=out_of_range)
@@ -331,6 +347,7 @@ def test_readout_edge_bias_is_bounded_and_documented(out_of_range: str) -> None:
     assert "padded_range" in (HLGaussLoss.__doc__ or "")
 
 
+@backend_independent
 def test_padded_range_removes_the_edge_bias() -> None:
     lo, hi = padded_range(-10.0, 10.0, 51)
     loss = HLGaussLoss(lo, hi, 51)

@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
+from _helpers import backend_independent
 
 from hlgauss_torch import (
     C51Loss,
@@ -38,6 +39,7 @@ def _inputs(n: int = 16, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
 # ------------------------------------------------------------------------------------------
 
 
+@backend_independent
 @pytest.mark.parametrize(
     ("kwargs", "name"),
     [
@@ -54,6 +56,7 @@ def test_sigma_too_narrow_for_the_bins_is_refused_naming_the_argument(
         HLGaussLoss(-5.0, 5.0, K, **kwargs)
 
 
+@backend_independent
 @pytest.mark.parametrize("value", [math.nan, math.inf, -1.0, 0.0])
 @pytest.mark.parametrize("name", ["sigma", "sigma_ratio"])
 def test_sigma_not_finite_or_not_positive_is_refused(name: str, value: float) -> None:
@@ -61,6 +64,7 @@ def test_sigma_not_finite_or_not_positive_is_refused(name: str, value: float) ->
         HLGaussLoss(-5.0, 5.0, K, **{name: value})
 
 
+@backend_independent
 @pytest.mark.parametrize("name", ["sigma", "sigma_ratio"])
 @pytest.mark.parametrize("value", [True, "0.5", None])
 def test_sigma_that_is_not_a_number_is_refused(name: str, value: object) -> None:
@@ -87,6 +91,7 @@ def test_narrowest_accepted_sigma_gives_finite_losses_and_distributions(
     torch.testing.assert_close(probs.sum(-1), torch.ones(len(target), dtype=dtype))
 
 
+@backend_independent
 def test_custom_edges_check_sigma_against_the_smallest_bin() -> None:
     edges = torch.tensor([0.0, 1e-3, 1.0, 2.0])
     HLGaussLoss(edges=edges, sigma=2e-9)
@@ -137,12 +142,14 @@ def test_support_of_another_number_of_bins_is_used() -> None:
     torch.testing.assert_close(loss_fn.centers, ref.centers)
 
 
+@backend_independent
 def test_assigned_support_keeps_the_device_and_dtype() -> None:
     loss_fn = TwoHotLoss(-5.0, 5.0, K).double().to("meta")
     loss_fn.support = Support.uniform(0.0, 1.0, 3, kind="centers")
     assert loss_fn.centers.device.type == "meta" and loss_fn.centers.dtype == torch.float64
 
 
+@backend_independent
 def test_support_of_the_wrong_kind_or_type_is_refused() -> None:
     loss_fn = HLGaussLoss(-5.0, 5.0, K)
     with pytest.raises(ValueError, match="HLGaussLoss needs a support of bin edges"):
@@ -156,6 +163,7 @@ def test_support_of_the_wrong_kind_or_type_is_refused() -> None:
     assert loss_fn.num_bins == K
 
 
+@backend_independent
 def test_derived_centres_cannot_be_assigned_apart_from_the_edges() -> None:
     loss_fn = HLGaussLoss(-5.0, 5.0, K)
     loss_fn.centers = loss_fn.centers.clone()  # the centres the edges imply: accepted
@@ -173,6 +181,7 @@ def test_support_replaced_by_assignment_is_used() -> None:
     torch.testing.assert_close(loss_fn.transform_to_probs(target), ref.transform_to_probs(target))
 
 
+@backend_independent
 def test_invalid_support_assigned_through_its_buffer_raises() -> None:
     loss_fn = TwoHotLoss(-5.0, 5.0, K)
     bad = loss_fn.centers.clone()
@@ -182,6 +191,7 @@ def test_invalid_support_assigned_through_its_buffer_raises() -> None:
     assert torch.isfinite(loss_fn.centers).all()
 
 
+@backend_independent
 def test_device_moves_and_casts_keep_the_support_without_reading_values() -> None:
     loss_fn = HLGaussLoss(-5.0, 5.0, K)
     on_meta = copy.deepcopy(loss_fn).to("meta")  # no values to read: the support carries
@@ -195,6 +205,7 @@ def test_device_moves_and_casts_keep_the_support_without_reading_values() -> Non
 # ------------------------------------------------------------------------------------------
 
 
+@backend_independent
 def test_two_hot_state_dict_into_hl_gauss_names_the_mismatch() -> None:
     with pytest.raises(RuntimeError, match=r'Missing key\(s\) in state_dict: "edges"'):
         HLGaussLoss(-5.0, 5.0, K).load_state_dict(TwoHotLoss(-5.0, 5.0, K + 1).state_dict())
@@ -214,6 +225,7 @@ def test_state_dict_with_another_number_of_bins_rebuilds_the_support() -> None:
     torch.testing.assert_close(head.support.centers, torch.linspace(-1.0, 1.0, 5))
 
 
+@backend_independent
 def test_state_dict_with_an_invalid_support_is_refused() -> None:
     state = TwoHotLoss(-5.0, 5.0, K).state_dict()
     state["centers"] = state["centers"].flip(0)
@@ -284,6 +296,7 @@ def test_numpy_scalars_are_accepted_as_numbers(int_type: type, float_type: type)
         assert cls(lo, hi, k).num_bins == K
 
 
+@backend_independent
 @pytest.mark.parametrize(
     ("kwargs", "error"),
     [
@@ -299,6 +312,7 @@ def test_non_numbers_and_bools_are_still_refused(kwargs: dict[str, object], erro
         TwoHotLoss(**args)  # type: ignore[arg-type]
 
 
+@backend_independent
 @pytest.mark.parametrize(
     "make",
     [lambda: HLGaussLoss(0, 1, 11), lambda: TwoHotLoss(0, 1, 11), lambda: C51Loss(0, 1, 11)],

@@ -10,6 +10,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from _helpers import backend_independent
 from _reference import cross_entropy_ref, hl_gauss_ref
 
 from hlgauss_torch import C51Loss, CategoricalHead, CategoricalProjection, HLGaussLoss, TwoHotLoss
@@ -36,6 +37,7 @@ def _target_for(loss: torch.nn.Module, batch: tuple[int, ...], seed: int = 0) ->
 # ------------------------------------------------------------------------------------------
 
 
+@backend_independent
 @pytest.mark.parametrize("loss", _losses(), ids=lambda m: type(m).__name__)
 def test_constants_are_buffers(loss: torch.nn.Module) -> None:
     buffers = dict(loss.named_buffers())
@@ -47,6 +49,7 @@ def test_constants_are_buffers(loss: torch.nn.Module) -> None:
     assert all(b.device.type == "meta" for b in m.buffers())
 
 
+@backend_independent
 @pytest.mark.parametrize("cast", [torch.float16, torch.bfloat16])
 @pytest.mark.parametrize(
     "module",
@@ -68,6 +71,7 @@ def test_narrow_casts_keep_the_support_exact(module: torch.nn.Module, cast: torc
     assert all(p.dtype == cast for p in narrow.parameters())  # a head's weights do get cast
 
 
+@backend_independent
 def test_projection_centers_are_a_buffer() -> None:
     proj = CategoricalProjection(-5.0, 5.0, K)
     assert "centers" in dict(proj.named_buffers())
@@ -107,6 +111,7 @@ def test_constructors_do_not_touch_the_global_rng() -> None:
     assert torch.equal(torch.get_rng_state(), state)
 
 
+@backend_independent
 @pytest.mark.parametrize("loss", _losses(), ids=lambda m: type(m).__name__)
 def test_extra_repr(loss: torch.nn.Module) -> None:
     r = repr(loss)
@@ -255,6 +260,7 @@ def test_autocast(cls) -> None:  # type: ignore[no-untyped-def]
     assert lin.weight.grad is not None and torch.isfinite(lin.weight.grad).all()
 
 
+@backend_independent
 def test_low_precision_targets_are_upcast() -> None:
     loss = HLGaussLoss(-5.0, 5.0, K)
     t16 = torch.tensor([0.1, 2.3, -4.9]).half()
@@ -320,6 +326,7 @@ def test_shape_mismatch_raises_with_both_shapes(cls) -> None:  # type: ignore[no
         loss.value_from_logits(torch.zeros(4, K - 1))
 
 
+@backend_independent
 def test_diagnostics_are_tensors() -> None:
     loss = HLGaussLoss(-1.0, 1.0, 5)
     frac = loss.out_of_support_fraction(torch.tensor([-2.0, 0.0, 0.5, 3.0, math.nan]))

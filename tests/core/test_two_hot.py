@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from _helpers import backend_independent
 from _reference import cross_entropy_ref, softmax_ref, two_hot_ref
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -31,6 +32,7 @@ def _mean_tol(lo: float, hi: float) -> float:
     return 4 * float(np.spacing(np.float32(max(abs(lo), abs(hi)))))
 
 
+@backend_independent
 @pytest.mark.parametrize(("lo", "hi", "k"), SUPPORTS)
 def test_probs_match_loop_reference(lo: float, hi: float, k: int) -> None:
     loss = TwoHotLoss(lo, hi, k)
@@ -53,6 +55,7 @@ def test_probs_match_loop_reference(lo: float, hi: float, k: int) -> None:
         assert np.count_nonzero(row) <= 2
 
 
+@backend_independent
 @pytest.mark.parametrize(("lo", "hi", "k"), SUPPORTS)
 def test_mean_is_exactly_the_target(lo: float, hi: float, k: int) -> None:
     loss = TwoHotLoss(lo, hi, k)
@@ -61,6 +64,7 @@ def test_mean_is_exactly_the_target(lo: float, hi: float, k: int) -> None:
     assert (back.double() - y.double()).abs().max().item() <= _mean_tol(lo, hi)
 
 
+@backend_independent
 @settings(max_examples=50, deadline=None)
 @given(
     lo=st.floats(-1e4, 1e4),
@@ -86,12 +90,14 @@ def test_property_mean_exact_for_every_in_range_target(
     assert (back.double() - y.double()).abs().max().item() <= _mean_tol(lo, hi)
 
 
+@backend_independent
 def test_on_atoms_the_target_is_exactly_one_hot() -> None:
     loss = TwoHotLoss(-10.0, 10.0, 51)
     p = loss.transform_to_probs(loss.centers)
     torch.testing.assert_close(p, torch.eye(51), rtol=0, atol=0)
 
 
+@backend_independent
 def test_golden_values() -> None:
     z = torch.tensor([-1.0, 0.0, 1.0])
     p = F.two_hot_probs(torch.tensor([0.25, -0.75, 2.0, -5.0]), z)
@@ -101,6 +107,7 @@ def test_golden_values() -> None:
     torch.testing.assert_close(p, expected, rtol=0, atol=1e-7)
 
 
+@backend_independent
 def test_custom_atoms() -> None:
     atoms = [-5.0, -1.0, 0.0, 0.5, 3.0, 10.0]
     loss = TwoHotLoss(centers=atoms)
@@ -128,6 +135,7 @@ def rlax_two_hot(y: torch.Tensor, lo: float, hi: float, k: int) -> torch.Tensor:
     return lower_one_hot + upper_one_hot
 
 
+@backend_independent
 def test_regression_no_rlax_epsilon_bias() -> None:
     lo, hi, k = 0.0, 1e-3, 11  # atoms 1e-4 apart: rlax's 1e-5 is a 10% bias
     y = torch.linspace(lo, hi, 1001, dtype=torch.float64)
@@ -158,6 +166,7 @@ def tdmpc2_two_hot(x: torch.Tensor, vmin: float, vmax: float, k: int) -> torch.T
     return out
 
 
+@backend_independent
 @pytest.mark.parametrize(("lo", "hi", "k"), [(-1.0, 50.0, 255), (-64.7, 483.3, 115)])
 def test_regression_no_wraparound_at_the_top_edge(lo: float, hi: float, k: int) -> None:
     top = torch.tensor([hi, hi + 1.0, 1e30, math.inf])
