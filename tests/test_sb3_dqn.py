@@ -604,3 +604,13 @@ def test_recipes_give_every_loss_and_default_to_the_recommended_one(recipe: Any)
             recipe(loss, tuned=False)["learning_rate"]
             == recipe("mse", tuned=False)["learning_rate"]
         )
+
+
+@pytest.mark.parametrize("recipe", [cartpole_dqn_kwargs, minatar_dqn_kwargs])
+def test_recipes_train_with_fused_adam_the_optimizer_their_evidence_used(recipe: Any) -> None:
+    kwargs = recipe()
+    assert kwargs["policy_kwargs"]["optimizer_kwargs"] == {"fused": True}
+    if recipe is cartpole_dqn_kwargs:
+        model = HLGaussDQN("MlpPolicy", "CartPole-v1", **kwargs)
+        assert model.policy.optimizer.defaults["fused"] is True
+        assert model.policy.net_arch == [256, 256]

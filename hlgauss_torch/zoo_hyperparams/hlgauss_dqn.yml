@@ -20,7 +20,7 @@ CartPole-v1:
   gradient_steps: 128
   exploration_fraction: 0.16
   exploration_final_eps: 0.04
-  policy_kwargs: "dict(net_arch=[256, 256])"
+  policy_kwargs: "dict(net_arch=[256, 256], optimizer_kwargs=dict(fused=True))"
   loss: hl_gauss
   v_min: 0.0
   v_max: 100.0
@@ -46,6 +46,7 @@ minatar: &minatar
   gradient_steps: 1
   exploration_fraction: 0.2
   exploration_final_eps: 0.01
+  policy_kwargs: "dict(optimizer_kwargs=dict(fused=True))"
   loss: mse
   v_min: -10.0
   v_max: 10.0

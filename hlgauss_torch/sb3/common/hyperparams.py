@@ -48,7 +48,9 @@ def _recipe(
         loss = RECOMMENDED_LOSS[setting]
     check_choice("loss", loss, LOSSES)
     extra = _TUNED.get((setting, loss), {}) if tuned else {}
-    return {**schedule, "loss": loss, **_SUPPORTS[setting], **extra}
+    # fused Adam: the optimizer every measured run of these recipes used (and faster on CPU)
+    policy_kwargs = {**schedule.pop("policy_kwargs", {}), "optimizer_kwargs": {"fused": True}}
+    return {**schedule, "policy_kwargs": policy_kwargs, "loss": loss, **_SUPPORTS[setting], **extra}
 
 
 def cartpole_dqn_kwargs(loss: str | None = None, *, tuned: bool = True) -> dict[str, Any]:
