@@ -39,7 +39,7 @@ RATES: dict[str, dict[float, str]] = {
     "hl_gauss": {2.5e-4: "hl_gauss", 1e-3: "hl_gauss_lr1e-3", 3e-3: "hl_gauss_lr3e-3"},
 }
 #: what was tried on top of HL-Gauss's best rate (only 1e-3 has them)
-ON_TOP = {1e-3: {"sigma 2 bins": "hl_gauss_lr1e-3_sigma2", "padded": "hl_gauss_lr1e-3_padded"}}
+ON_TOP = {1e-3: {"sigma2": "hl_gauss_lr1e-3_sigma2", "padded": "hl_gauss_lr1e-3_padded"}}
 
 
 def final_measure(record: dict[str, Any]) -> float:
@@ -117,6 +117,14 @@ def settle(records: Sequence[dict[str, Any]], reps: int = REPS) -> dict[str, Any
             "bracketed": min(means) < b < max(means),
             "mean_area_by_rate": {str(k): v for k, v in sorted(means.items())},
             "seeds_by_rate": {str(k): int(_values(records, rates[k], "area").size) for k in means},
+            # the best rate's area against each other rate's
+            "best_vs_rate": {
+                str(k): ratio_ci(
+                    _values(records, rates[b], "area"), _values(records, rates[k], "area"), reps
+                )
+                for k in means
+                if k != b
+            },
         }
     hv, mv = best["hl_gauss"]["best_variant"], best["mse"]["best_variant"]
     h_area, m_area = _values(records, hv, "area"), _values(records, mv, "area")
@@ -236,6 +244,7 @@ def main(argv: list[str] | None = None) -> None:
         "script": "benchmarks/cartpole_settle.py",
         "command": "python -m benchmarks.cartpole_settle",
         "plan": {"planned": len(plan), "done": sum(p in have for p in plan)},
+        "config": {"seeds": min(res["hl_gauss_vs_mse"]["seeds"]), "reps": args.reps},
         "source": {"sweep": "rl_diagnose_cartpole", "runs_file": store.write_runs()},
         "summary": res,
     }

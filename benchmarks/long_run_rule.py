@@ -21,14 +21,13 @@ writes ``results/rl_long_rule.{json,md}``.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
 
-from benchmarks._common import RESULTS, RawStore
+from benchmarks._common import RawStore, write_outputs
 from benchmarks.stats import probability_of_improvement
 
 GAMES = (
@@ -41,6 +40,15 @@ GAMES = (
 RATES: dict[str, dict[float, str]] = {
     "mse": {3e-4: "mse_lr3e-4", 1e-3: "mse", 3e-3: "mse_lr3e-3"},
     "hl_gauss": {3e-4: "hl_gauss_lr3e-4", 1e-3: "hl_gauss_lr1e-3", 3e-3: "hl_gauss"},
+}
+#: the seeds a game the rule asks of each variant of the bracket (``benchmarks/README.md``)
+BRACKET_SEEDS = {
+    "mse_lr3e-4": 3,
+    "mse": 5,
+    "mse_lr3e-3": 3,
+    "hl_gauss_lr3e-4": 3,
+    "hl_gauss_lr1e-3": 5,
+    "hl_gauss": 5,
 }
 FINAL_WINDOWS = 10
 REPS = 10_000
@@ -240,10 +248,24 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--reps", type=int, default=REPS)
     args = ap.parse_args(argv)
-    records = RawStore("rl_long", False).load_all()
+    store = RawStore("rl_long", False)
+    records = store.load_all()
     result = decide(records, reps=args.reps)
-    (RESULTS / "rl_long_rule.json").write_text(json.dumps(result, indent=1))
-    (RESULTS / "rl_long_rule.md").write_text(report(result))
+    plan = [(v, g, s) for v, n in BRACKET_SEEDS.items() for g in GAMES for s in range(n)]
+    have = {(r["variant"], r["game"], r["seed"]) for r in records}
+    payload = {
+        "script": "benchmarks/long_run_rule.py",
+        "command": "python -m benchmarks.long_run_rule",
+        "plan": {"planned": len(plan), "done": sum(p in have for p in plan)},
+        "config": {
+            "seeds": min(min(d["seeds"]) for d in result["per_game"].values()),
+            "bracket_seeds": BRACKET_SEEDS,
+            "reps": args.reps,
+        },
+        "source": {"sweep": "rl_long", "runs_file": store.write_runs()},
+        "summary": result,
+    }
+    write_outputs("rl_long_rule", False, payload, report(result))
     print(report(result))
 
 

@@ -197,12 +197,12 @@ MEASURED = (
         ("hl_gauss_noise1", "mse_noise1"),
     ),
     Row(
-        "single-file CartPole DQN (`examples/05`), both at Adam 1e-3",
+        "single-file CartPole DQN (`examples/05`), each loss at its best rate (1e-3 both)",
         "50k steps",
-        "rl_diagnose_cartpole",
-        ("summary", "effects", "classic control", "hl_gauss_lr1e-3_vs_mse_lr1e-3", "area"),
+        "cartpole_settle",
+        ("summary", "hl_gauss_vs_mse", "area"),
         "HL-Gauss's area against MSE's",
-        ("hl_gauss_lr1e-3", "mse_lr1e-3"),
+        (),
     ),
     Row(
         "MinAtar (4 games), the shipped recipes (HL-Gauss 3e-3, MSE 1e-3)",
@@ -214,12 +214,13 @@ MEASURED = (
         probability=True,
     ),
     Row(
-        "MinAtar (4 games), both at Adam 1e-3",
+        "MinAtar (4 games), both at Adam 1e-3 (the long-run rule: not yet bracketed)",
         "250k steps",
-        "rl_long",
-        ("summary", "effects", "MinAtar", "hl_gauss_lr1e-3_vs_mse", "area"),
-        "HL-Gauss's area against MSE's",
-        ("hl_gauss_lr1e-3", "mse"),
+        "rl_long_rule",
+        ("summary", "p_area"),
+        "P(HL-Gauss > MSE), area",
+        (),
+        probability=True,
     ),
 )
 
