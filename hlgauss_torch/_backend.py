@@ -112,8 +112,9 @@ def pick(
 
     Args:
         op: ``"hl_gauss"`` (clipped targets), ``"hl_gauss_truncate"``, ``"two_hot"``,
-            ``"probs"`` (a cross-entropy against given probabilities), ``"expected_value"``
-            or ``"projection"``.
+            ``"probs"`` (a cross-entropy against given probabilities), ``"expected_value"``,
+            ``"balanced_expected_value"`` (the readout summed in mirrored pairs, for
+            non-uniform supports) or ``"projection"``.
         device_type: The logits' (or probabilities') device type.
         dtype: The compute dtype.
         numel: Logits in the call (rows x bins).
@@ -125,6 +126,8 @@ def pick(
         One of the path names above.
     """
     t = THRESHOLDS
+    if op == "balanced_expected_value":
+        return PYTORCH  # the kernel sums left to right; the paired sum is PyTorch's
     if op == "expected_value":
         if numel < t["NATIVE_EXPECTED_MIN_LOGITS"]:
             return PYTORCH

@@ -458,12 +458,29 @@ def projection(q: Tensor, r: Tensor, g: Tensor, d: Tensor, centers: Tensor) -> T
     return atom_projection(q, r, g, d, centers)
 
 
-def softmax_value(logits: Tensor, centers: Tensor) -> Tensor:
+def expectation(probs: Tensor, centers: Tensor, balanced: bool) -> Tensor:
+    """``sum_i p_i c_i`` over the last dimension: one matrix product, or in mirrored pairs.
+
+    ``balanced``: ``sum_{i < m} (p_i c_i + p_{K-1-i} c_{K-1-i})`` (``m = K // 2``) plus the
+    middle term for odd ``K``; see :func:`hlgauss_torch.functional.probs_to_value`.
+    """
+    if not balanced:
+        return torch.matmul(probs, centers)
+    k = centers.numel()
+    m = k // 2
+    terms = probs * centers
+    pairs = terms[..., :m].flip(-1) + terms[..., k - m :]
+    out = pairs.sum(-1)
+    return terms[..., m] + out if k % 2 else out
+
+
+def softmax_value(logits: Tensor, centers: Tensor, balanced: bool = False) -> Tensor:
     """:func:`hlgauss_torch.functional.value_from_logits` after its argument checks."""
     dtype = compute_dtype(logits.dtype)
     device_type = logits.device.type
     requires_grad = logits.requires_grad or centers.requires_grad
-    path = B.pick("expected_value", device_type, dtype, logits.numel(), 0, requires_grad)
+    op = "balanced_expected_value" if balanced else "expected_value"
+    path = B.pick(op, device_type, dtype, logits.numel(), 0, requires_grad)
     if path == B.NATIVE:
         flat = logits.reshape(-1, logits.shape[-1])
         if flat.dtype != dtype:
@@ -471,4 +488,4 @@ def softmax_value(logits: Tensor, centers: Tensor) -> Tensor:
         return kernels.softmax_expectation(flat, centers).view(logits.shape[:-1])
     with no_autocast(device_type):
         probs = torch.softmax(logits.to(dtype), dim=-1)
-        return torch.matmul(probs, centers.to(dtype))
+        return expectation(probs, centers.to(dtype), balanced)

@@ -78,10 +78,14 @@ def hl_gauss_probs(
     ``p_i = Phi((e_{i+1} - y) / sigma) - Phi((e_i - y) / sigma)``, renormalised over the
     support. Finite, non-negative and summing to 1 for every finite or infinite target.
 
+    On a non-uniform ``support`` the Gaussian is built where its bins are uniform (see
+    :func:`hl_gauss_loss`): ``p_i = Phi((u_{i+1} - f(y)) / sigma) - Phi((u_i - f(y)) / sigma)``.
+
     Args:
         target: ``(*batch)`` targets ``y`` in value units.
         edges: ``(K + 1,)`` increasing bin edges.
-        sigma: Standard deviation of the Gaussian in value units (> 0).
+        sigma: Standard deviation of the Gaussian (> 0): in value units, or in the uniform
+            space's units on a non-uniform ``support``.
         out_of_range: What a target outside ``[edges[0], edges[-1]]`` means. ``"clip"``
             (default): it is clipped to the nearest end, so its distribution is the one of the
             end value (82% of the mass in the end bin for ``sigma = 0.75`` bins). ``"truncate"``:
@@ -89,7 +93,8 @@ def hl_gauss_probs(
             tends to one-hot on the end bin as ``y`` moves away (computed in log space, so it
             never turns into 0/0 as the listing does about 6 sigma out).
         support: The :class:`~hlgauss_torch.Support` of ``edges``, when known (the modules
-            pass theirs): its narrowest bin saves ``"truncate"`` a device read per call.
+            pass theirs): its narrowest bin saves ``"truncate"`` a device read per call, and
+            a non-uniform one gives the space where the Gaussian is built.
 
     Returns:
         ``(*batch, K)`` probabilities in at least float32.
@@ -102,8 +107,31 @@ def hl_gauss_probs(
         tensor([1., 1.])
     """
     check_choice("out_of_range", out_of_range, OUT_OF_RANGE)
-    min_width = None if support is None else _geometry(support, edges, "edges")[0]
+    if support is None:
+        return _targets.hl_gauss_dense(target, edges, sigma, out_of_range, None)
+    min_width, uniform = _geometry(support, edges, "edges")
+    if uniform is None:
+        target, edges, min_width, _ = _uniform_space(
+            support, target, edges, compute_dtype(target.dtype)
+        )
     return _targets.hl_gauss_dense(target, edges, sigma, out_of_range, min_width)
+
+
+def _uniform_space(
+    support: Support, target: Tensor, edges: Tensor, dtype: torch.dtype
+) -> tuple[Tensor, Tensor, float, tuple[float, float]]:
+    """A target on non-uniform edges, moved to where HL-Gauss builds its Gaussian.
+
+    Returns ``(u, grid, grid_width, (u_0, grid_width))``: the target in the support's uniform
+    space (:meth:`~hlgauss_torch.Support.to_grid`; in ``dtype``, with no gradient), the grid
+    on the edges' device, its width, and the uniform geometry the kernels take.
+    """
+    check_support_device(target, edges, "edges", "target")
+    y = target.detach()
+    u = support.to_grid(y if y.dtype == dtype else y.to(dtype), edges)
+    grid = support.grid_on(edges.device, edges.dtype)
+    width = support.grid_width
+    return u, grid, width, (float(support._grid[0]), width)  # type: ignore[index]
 
 
 def _geometry(
@@ -142,6 +170,21 @@ def hl_gauss_loss(
     A drop-in for ``F.mse_loss(value, target)``: a categorical head's logits are trained
     towards a Gaussian of width ``sigma`` around each target, integrated over the bins.
 
+    **Non-uniform bins.** One ``sigma`` in value units cannot suit bins of different widths:
+    on symlog edges over ``+-3000`` (101 bins) the mean width is 59, the inner bins 0.17, so
+    ``0.75 x`` the mean spreads a target near 0 over dozens of bins. Given a non-uniform
+    ``support``, the Gaussian is therefore built in the support's uniform space (its
+    :attr:`~hlgauss_torch.Support.grid`, bins ``u_i = f(e_i)`` all ``du`` wide, with
+    ``f = support.to_grid``: the support's transform, e.g. symlog, or the piecewise-linear
+    map through arbitrary edges): ``p_i = Phi((u_{i+1} - f(y)) / sigma) - Phi((u_i - f(y))
+    / sigma)``, with ``sigma`` in that space's units (``sigma = 0.75 du``: mass on about six
+    bins wherever the target lies). As ``f`` is increasing, ``P(e_i <= Y < e_{i+1})`` for
+    ``f(Y) ~ N(f(y), sigma^2)`` is exactly this ``p_i``: the target is the distribution of a
+    value whose transform is Gaussian (a log-normal-like spread on symlog bins, relative to
+    ``1 + |y|``). Clipping (``f(clip(y)) = clip(f(y))``) and truncation are the same in
+    either space. The readout stays ``sum_i p_i c_i`` at the bins' centres in value units.
+    Without ``support``, the Gaussian is built over ``edges`` in value units.
+
     Args:
         logits: ``(*batch, K)`` unnormalised log-probabilities; any float dtype (bf16/fp16 are
             computed in float32).
@@ -162,7 +205,8 @@ def hl_gauss_loss(
         validate_args: ``False`` skips the NaN check (which costs a device sync).
         support: The :class:`~hlgauss_torch.Support` of ``edges``, when known (the modules
             pass theirs): its narrowest bin width and uniform spacing save a device read per
-            call and let uniform bins take an arithmetic bin lookup.
+            call and let uniform bins take an arithmetic bin lookup; a non-uniform one gives
+            the space where the Gaussian is built (above), with ``sigma`` in its units.
 
     Returns:
         The loss in at least float32: a scalar, or ``(*batch)`` for ``reduction="none"``.
@@ -183,6 +227,9 @@ def hl_gauss_loss(
         min_width, uniform = edges_min_width(edges), None
     else:
         min_width, uniform = _geometry(support, edges, "edges")
+        if uniform is None:  # uniform bins in the support's uniform space
+            dtype = compute_dtype(logits.dtype)
+            target, edges, min_width, uniform = _uniform_space(support, target, edges, dtype)
     return _cross_entropy.hl_gauss_ce(
         logits, target, edges, sigma, reduction, weight, mask, out_of_range, nan_policy,
         validate_args, min_width, uniform,
@@ -360,38 +407,81 @@ def cross_entropy_with_probs(
 # --------------------------------------------------------------------------------------------
 
 
-def probs_to_value(probs: Tensor, centers: Tensor) -> Tensor:
+def _balanced(support: Support | None, centers: Tensor) -> bool:
+    """Whether a readout on ``centers`` sums in symmetric pairs: on a non-uniform ``support``."""
+    if support is None:
+        return False
+    if support.num_bins != centers.numel():
+        raise ValueError(
+            f"support has {support.num_bins} bins but centers has {centers.numel()}: pass the "
+            "support that centers come from"
+        )
+    return not support.is_uniform
+
+
+def probs_to_value(probs: Tensor, centers: Tensor, *, support: Support | None = None) -> Tensor:
     """Expected value ``sum_i p_i c_i`` of ``(*batch, K)`` probabilities; returns ``(*batch)``.
+
+    On a non-uniform ``support`` (e.g. :meth:`~hlgauss_torch.Support.symexp`, centres up to
+    ``+-4.85e8``) a left-to-right sum rounds at the scale of the largest centres: the float32
+    readout of uniform probabilities on DreamerV3's 255 bins would be -0.25, not 0. There
+    the sum is taken in mirrored pairs, ``sum_{i < m} (p_i c_i + p_{K-1-i} c_{K-1-i})`` (plus
+    the middle term for odd ``K``), as DreamerV3 does: each pair's large terms cancel before
+    they are added up, and on a symmetric support (``c_{K-1-i} = -c_i``) symmetric
+    probabilities read out exactly 0 in any precision. Uniform supports keep the one matrix
+    product, which is several times faster at the sizes of a training step (the rounding
+    is then at the scale of the support's ends, which are the value's own).
+
+    Args:
+        probs: ``(*batch, K)`` probabilities.
+        centers: ``(K,)`` bin centres or atoms.
+        support: The :class:`~hlgauss_torch.Support` of ``centers``, when known (the modules
+            and heads pass theirs): a non-uniform one takes the paired sum.
+
+    References:
+        Hafner et al. 2023, "Mastering Diverse Domains through World Models", arXiv
+        2301.04104 (the symmetric sum of the Two-Hot readout).
 
     Examples:
         >>> import torch
         >>> probs_to_value(torch.tensor([0.25, 0.75]), torch.tensor([0.0, 4.0]))
         tensor(3.)
+        >>> from hlgauss_torch import Support
+        >>> s = Support.symexp(255)
+        >>> probs_to_value(torch.full((255,), 1 / 255), s.centers, support=s)
+        tensor(0.)
     """
     check_bins(probs, centers.numel(), "probs")
     check_support_device(probs, centers, "centers", "probs")
+    balanced = _balanced(support, centers)
     dtype = compute_dtype(probs.dtype)
     with no_autocast(probs.device.type):
-        return torch.matmul(probs.to(dtype), centers.to(dtype))
+        return _cross_entropy.expectation(probs.to(dtype), centers.to(dtype), balanced)
 
 
-def value_from_logits(logits: Tensor, centers: Tensor) -> Tensor:
+def value_from_logits(logits: Tensor, centers: Tensor, *, support: Support | None = None) -> Tensor:
     """Expected value of ``softmax(logits)`` over ``centers``: ``(*batch, K) -> (*batch)``.
 
     The readout of every loss, head and policy. Computed in at least float32 (the logits'
     dtype if wider, autocast off), differentiable with respect to the logits. Where no
     gradient is needed (``torch.no_grad()``, or logits and centres that do not require one),
     large CPU batches take the native kernel: one pass, no ``(*batch, K)`` probabilities (a
-    categorical DQN's TD targets, PPO's value readout).
+    categorical DQN's TD targets, PPO's value readout). On a non-uniform ``support`` the sum
+    is the paired one of :func:`probs_to_value` (in PyTorch: the kernel sums left to right),
+    so that zero logits on a symmetric support read out exactly 0.
 
     Examples:
         >>> import torch
         >>> value_from_logits(torch.zeros(3), torch.tensor([-1.0, 0.0, 4.0]))
         tensor(1.)
+        >>> from hlgauss_torch import Support
+        >>> s = Support.symexp(255)
+        >>> value_from_logits(torch.zeros(2, 255), s.centers, support=s)
+        tensor([0., 0.])
     """
     check_bins(logits, centers.numel())
     check_support_device(logits, centers, "centers", "logits")
-    return _cross_entropy.softmax_value(logits, centers)
+    return _cross_entropy.softmax_value(logits, centers, _balanced(support, centers))
 
 
 def probs_from_logits(logits: Tensor, num_bins: int | None = None) -> Tensor:

@@ -150,7 +150,13 @@ class CategoricalHead(SupportModule):
 
     At PyTorch's default initialisation the head predicts about the middle of the support
     (the mean of the centres); ``init_value`` starts it at a chosen value instead (see
-    :func:`init_categorical_bias_`).
+    :func:`init_categorical_bias_`). ``zero_init`` zeroes the linear layer, as DreamerV3 does
+    for its symexp Two-Hot heads: every input then gets uniform probabilities, whose readout
+    on a symmetric support is exactly 0 (the readout sums in mirrored pairs on non-uniform
+    supports), and the first gradient steps move all predictions alike. It is the default on
+    supports built from a transform (:meth:`Support.symexp
+    <hlgauss_torch.Support.symexp>`, :meth:`~hlgauss_torch.Support.from_transform`), the
+    supports for values of unknown scale.
 
     Args:
         in_features: Size of the input features.
@@ -162,8 +168,16 @@ class CategoricalHead(SupportModule):
         init_value: If given, the starting prediction (a number, or ``(n_outputs,)`` values):
             the bias is set to the log of the two-hot distribution of it on ``centers``.
             :meth:`for_loss` uses the loss's own target distribution instead.
+        zero_init: Whether to zero the linear layer's weight and bias (``init_value``, if
+            also given, then sets the bias). ``None`` (default): zero it on a support built
+            from a transform (``support.transform is not None``), keep PyTorch's
+            initialisation otherwise.
 
     Every argument after ``centers`` is keyword-only.
+
+    References:
+        Hafner et al. 2023, "Mastering Diverse Domains through World Models", arXiv
+        2301.04104 (the zero-initialised output layer of the symexp Two-Hot heads).
 
     Attributes:
         support: The :class:`~hlgauss_torch.Support`. Assigning a new one replaces the
@@ -185,6 +199,10 @@ class CategoricalHead(SupportModule):
         >>> start = CategoricalHead.for_loss(64, loss_fn, init_value=2.5)
         >>> start.value_from_logits(start(torch.zeros(1, 64))).detach()
         tensor([2.5000])
+        >>> from hlgauss_torch import TwoHotLoss
+        >>> dreamer = CategoricalHead.for_loss(64, TwoHotLoss.symexp(255))  # zero-initialised
+        >>> dreamer.value_from_logits(dreamer(torch.randn(3, 64))).detach()
+        tensor([0., 0., 0.])
     """
 
     centers: Tensor
@@ -199,14 +217,22 @@ class CategoricalHead(SupportModule):
         n_outputs: int | None = None,
         bias: bool = True,
         init_value: float | Sequence[float] | Tensor | None = None,
+        zero_init: bool | None = None,
     ) -> None:
         super().__init__()
         support = centers if isinstance(centers, Support) else Support.from_centers(centers)
         if n_outputs is not None and n_outputs < 1:
             raise ValueError(f"n_outputs must be >= 1 or None, got {n_outputs}")
+        if zero_init is not None and not isinstance(zero_init, bool):
+            raise TypeError(f"zero_init must be True, False or None, got {zero_init!r}")
         self.n_outputs = n_outputs
         self.support = support
         self.linear = nn.Linear(in_features, (n_outputs or 1) * self.num_bins, bias=bias)
+        if zero_init if zero_init is not None else support.transform is not None:
+            with torch.no_grad():
+                self.linear.weight.zero_()
+                if self.linear.bias is not None:
+                    self.linear.bias.zero_()
         if init_value is not None:
             self._init_value(self.centers, init_value)
 
@@ -231,11 +257,16 @@ class CategoricalHead(SupportModule):
         n_outputs: int | None = None,
         bias: bool = True,
         init_value: float | Sequence[float] | Tensor | None = None,
+        zero_init: bool | None = None,
     ) -> CategoricalHead:
         """A head on the support of ``loss`` (any loss of this package).
 
         ``init_value``, if given, starts the head at that prediction with the loss's own
-        target distribution (:func:`init_categorical_bias_`).
+        target distribution (:func:`init_categorical_bias_`). ``zero_init`` is the
+        constructor's: by default the layer is zeroed on the supports of
+        :meth:`TwoHotLoss.symexp <hlgauss_torch.TwoHotLoss.symexp>` and
+        :meth:`HLGaussLoss.symexp <hlgauss_torch.HLGaussLoss.symexp>` (built from a
+        transform), DreamerV3's construction.
         """
         support = getattr(loss, "support", None)
         if not isinstance(support, Support):
@@ -243,7 +274,7 @@ class CategoricalHead(SupportModule):
                 f"{type(loss).__name__} has no 'support': pass a loss of this package, or build "
                 "the head from centres with CategoricalHead(in_features, centers)"
             )
-        head = cls(in_features, support, n_outputs=n_outputs, bias=bias)
+        head = cls(in_features, support, n_outputs=n_outputs, bias=bias, zero_init=zero_init)
         if init_value is not None:
             head._init_value(loss, init_value)
         return head
@@ -284,7 +315,7 @@ class CategoricalHead(SupportModule):
         ``n_outputs`` is None), in at least float32.
         """
         self._check_logits(logits)
-        return F.value_from_logits(logits, self.centers)
+        return F.value_from_logits(logits, self.centers, support=self._support)
 
     def extra_repr(self) -> str:
         """The constructor arguments shown by ``repr``."""

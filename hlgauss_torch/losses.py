@@ -51,17 +51,25 @@ def _build_support(
     min_value: float | None,
     max_value: float | None,
     num_bins: int | None,
-    values: SupportLike | None,
+    values: SupportLike | Support | None,
     kind: SupportKind,
 ) -> tuple[Support, torch.device]:
     """The support of a constructor's arguments, and the device of its buffers.
 
-    ``values`` are explicit edges or centres (``kind``), passed instead of the range. The
-    device is an explicit tensor's own, else the ambient default one (``with torch.device``).
+    ``values`` are explicit edges or centres (``kind``), or a :class:`Support` of that kind,
+    passed instead of the range. The device is an explicit tensor's own, else the ambient
+    default one (``with torch.device``).
     """
     if values is not None:
         if num_bins is not None or min_value is not None or max_value is not None:
             raise ValueError(f"pass either min_value, max_value and num_bins or {kind}=, not both")
+        if isinstance(values, Support):
+            if values.kind != kind:
+                raise ValueError(
+                    f"{kind}= needs a support of {kind}, got one of {values.kind}: build it with "
+                    f"kind={kind!r}"
+                )
+            return values, torch.empty(()).device
         device = values.device if isinstance(values, Tensor) else torch.empty(()).device
         return Support(values, kind), device
     if min_value is None or max_value is None or num_bins is None:
@@ -109,11 +117,11 @@ class _CategoricalLoss(SupportModule):
 
     def transform_from_probs(self, probs: Tensor) -> Tensor:
         """Expected value ``sum_i p_i c_i`` of ``(*batch, K)`` probabilities -> ``(*batch)``."""
-        return F.probs_to_value(probs, self.centers)
+        return F.probs_to_value(probs, self.centers, support=self._support)
 
     def value_from_logits(self, logits: Tensor) -> Tensor:
         """Predicted value ``sum_i softmax(logits)_i c_i``: ``(*batch, K) -> (*batch)``."""
-        return F.value_from_logits(logits, self.centers)
+        return F.value_from_logits(logits, self.centers, support=self._support)
 
     def probs_from_logits(self, logits: Tensor) -> Tensor:
         """Predicted probabilities ``softmax(logits)``: ``(*batch, K) -> (*batch, K)``."""
@@ -143,11 +151,17 @@ class HLGaussLoss(_CategoricalLoss):
         min_value: Lower end of the support (value units).
         max_value: Upper end of the support; must be > ``min_value``.
         num_bins: Number of bins ``K >= 2``.
-        sigma: Gaussian standard deviation in value units; default ``sigma_ratio * bin_width``.
+        sigma: Gaussian standard deviation; default ``sigma_ratio * bin_width``. In value units
+            for uniform bins; for non-uniform ones, in the units of the support's uniform
+            space (:attr:`~hlgauss_torch.Support.grid`: the transform's, or bins for edges
+            without one), where the Gaussian is built (see below).
         sigma_ratio: ``sigma / bin_width`` when ``sigma`` is not given (default 0.75, the
-            paper's Table 4; mass on about 6 bins). For custom edges the mean width is used.
+            paper's Table 4; mass on about 6 bins). For non-uniform edges the width is the
+            one in the uniform space (:attr:`~hlgauss_torch.Support.grid_width`).
         reduction: ``"mean"`` (default), ``"sum"`` or ``"none"``.
-        edges: Instead of the three range arguments, ``(K + 1,)`` strictly increasing edges.
+        edges: Instead of the three range arguments, ``(K + 1,)`` strictly increasing edges,
+            or a :class:`~hlgauss_torch.Support` of edges (e.g. :meth:`Support.from_transform
+            <hlgauss_torch.Support.from_transform>`), which keeps its transform.
         out_of_range: ``"clip"`` (default): targets outside the support are clipped to its
             ends. ``"truncate"``: the paper's listing (Gaussian renormalised over the support),
             computed without its NaN.
@@ -173,6 +187,15 @@ class HLGaussLoss(_CategoricalLoss):
     Values within about ``sigma`` of the ends are read out with a bias towards the inside
     (up to about 0.7 bins at the ends for ``sigma_ratio = 0.75``): widen the support with
     :func:`hlgauss_torch.support.padded_range` if such values matter.
+
+    **Non-uniform edges.** The Gaussian is built in the support's uniform space: the target
+    ``y`` moves to ``u = f(y)`` (``f``: the support's transform, e.g. symlog for
+    :meth:`symexp`, or the piecewise-linear map through the edges), the edges to the
+    uniform grid ``u_i = f(e_i)`` and ``sigma`` is in that space's units, so that the
+    target's mass lies on about six bins wherever ``y`` is (see
+    :func:`hlgauss_torch.functional.hl_gauss_loss` for the maths). The readout stays
+    ``sum_i p_i c_i`` at the bin centres in value units, which on strongly non-uniform bins
+    reads a target out with a bias of a fraction of its bin's width.
 
     ``sigma`` is saved in ``state_dict`` (as extra state) with the edges, and restored by
     ``load_state_dict``. Assigning a new support keeps ``sigma`` in value units.
@@ -203,40 +226,86 @@ class HLGaussLoss(_CategoricalLoss):
         sigma: float | None = None,
         sigma_ratio: float = 0.75,
         reduction: Reduction = "mean",
-        edges: SupportLike | None = None,
+        edges: SupportLike | Support | None = None,
         out_of_range: OutOfRange = "clip",
         nan_policy: NanPolicy = "raise",
         validate_args: bool = True,
     ) -> None:
         support, device = _build_support(min_value, max_value, num_bins, edges, "edges")
         if sigma is None:
-            check_sigma(sigma_ratio, support.min_width, "sigma_ratio", scale=support.mean_width)
-            sigma = sigma_ratio * support.mean_width
+            width = support.grid_width
+            check_sigma(sigma_ratio, _sigma_min_width(support), "sigma_ratio", scale=width)
+            sigma = sigma_ratio * width
         else:
-            check_sigma(sigma, support.min_width)
+            check_sigma(sigma, _sigma_min_width(support))
         self.__dict__["_sigma"] = float(sigma)
         self.out_of_range = out_of_range
         self.nan_policy = nan_policy
         self.validate_args = validate_args
         super().__init__(support, device, reduction)
 
+    @classmethod
+    def symexp(
+        cls,
+        num_bins: int = 255,
+        *,
+        low: float = -20.0,
+        high: float = 20.0,
+        sigma_ratio: float = 0.75,
+        **kwargs: Any,
+    ) -> HLGaussLoss:
+        """HL-Gauss on edges uniform in symlog space, for values of unknown scale.
+
+        The edges are :meth:`Support.symexp(num_bins, low=low, high=high, kind="edges")
+        <hlgauss_torch.Support.symexp>` (``symexp(linspace(low, high, K + 1))``: bins about
+        ``0.16 (1 + |y|)`` wide for the defaults, over ``+-4.85e8``) and the Gaussian is
+        built in symlog space with ``sigma = sigma_ratio`` symlog-space bins, so every
+        target's mass lies on about six bins. Other keyword arguments are the constructor's.
+        :class:`~hlgauss_torch.CategoricalHead` zero-initialises its output layer on this
+        support, so the first prediction is exactly 0.
+
+        Args:
+            num_bins: Number of bins ``K >= 2`` (default 255).
+            low: Lower end in symlog units (default -20).
+            high: Upper end in symlog units (default 20).
+            sigma_ratio: ``sigma`` in symlog-space bin widths (default 0.75).
+            **kwargs: ``reduction``, ``out_of_range``, ``nan_policy``, ``validate_args``.
+
+        References:
+            Hafner et al. 2023, "Mastering Diverse Domains through World Models",
+            arXiv 2301.04104 (symlog, symexp-spaced bins).
+
+        Examples:
+            >>> import torch
+            >>> loss_fn = HLGaussLoss.symexp(255)
+            >>> p = loss_fn.transform_to_probs(torch.tensor([0.0, 1e3, -1e6]))
+            >>> (p.topk(6).values.sum(-1) > 0.99).tolist()
+            [True, True, True]
+        """
+        support = Support.symexp(num_bins, low=low, high=high, kind="edges")
+        return cls(edges=support, sigma_ratio=sigma_ratio, **kwargs)
+
     def _check_support(self, support: Support) -> None:
-        check_sigma(self._sigma, support.min_width)
+        check_sigma(self._sigma, _sigma_min_width(support))
 
     @property
     def sigma(self) -> float:
-        """The Gaussian's standard deviation in value units; checked when set."""
+        """The Gaussian's standard deviation, in the support's uniform space; checked when set.
+
+        Value units for uniform bins; for non-uniform ones, the units of
+        :attr:`~hlgauss_torch.Support.grid` (e.g. symlog units).
+        """
         return float(self._sigma)
 
     @sigma.setter
     def sigma(self, value: float) -> None:
-        check_sigma(value, self._support.min_width)
+        check_sigma(value, _sigma_min_width(self._support))
         self._sigma = float(value)
 
     @property
     def sigma_ratio(self) -> float:
-        """``sigma`` divided by the mean bin width."""
-        return self.sigma / self._support.mean_width
+        """``sigma`` divided by the bin width (in the uniform space for non-uniform bins)."""
+        return self.sigma / self._support.grid_width
 
     @property
     def out_of_range(self) -> OutOfRange:
@@ -310,6 +379,11 @@ class HLGaussLoss(_CategoricalLoss):
         )
 
 
+def _sigma_min_width(support: Support) -> float:
+    """The narrowest bin where HL-Gauss's Gaussian lives: in value units, or on the grid."""
+    return support.min_width if support.grid is None else support.grid_width
+
+
 class _AtomLoss(_CategoricalLoss):
     """The constructor Two-Hot and C51 share: atoms from a range, or explicit ``centers``."""
 
@@ -320,7 +394,7 @@ class _AtomLoss(_CategoricalLoss):
         num_bins: int | None = None,
         *,
         reduction: Reduction = "mean",
-        centers: SupportLike | None = None,
+        centers: SupportLike | Support | None = None,
         nan_policy: NanPolicy = "raise",
         validate_args: bool = True,
     ) -> None:
@@ -371,6 +445,40 @@ class TwoHotLoss(_AtomLoss):
         >>> loss_fn.transform_from_probs(loss_fn.transform_to_probs(torch.tensor([42.42])))
         tensor([42.4200])
     """
+
+    @classmethod
+    def symexp(
+        cls, num_bins: int = 255, *, low: float = -20.0, high: float = 20.0, **kwargs: Any
+    ) -> TwoHotLoss:
+        """DreamerV3's value and reward loss: Two-Hot on symexp-spaced atoms.
+
+        The atoms are :meth:`Support.symexp(num_bins, low=low, high=high)
+        <hlgauss_torch.Support.symexp>`, ``symexp(linspace(low, high, K))`` (255 atoms over
+        ``+-4.85e8`` by default), so no range has to be chosen for values of unknown scale.
+        The Two-Hot target is built on the atoms in value units (its mean is exactly the
+        clipped target) and the readout sums in mirrored pairs, so zero logits read out
+        exactly 0. A :class:`~hlgauss_torch.CategoricalHead` on this support (``for_loss``)
+        zero-initialises its output layer, as DreamerV3 does.
+
+        Args:
+            num_bins: Number of atoms ``K >= 2`` (default 255).
+            low: Lower end in symlog units (default -20).
+            high: Upper end in symlog units (default 20).
+            **kwargs: ``reduction``, ``nan_policy``, ``validate_args``.
+
+        References:
+            Hafner et al. 2023, "Mastering Diverse Domains through World Models",
+            arXiv 2301.04104 (symexp Two-Hot, zero-initialised output layer).
+
+        Examples:
+            >>> import torch
+            >>> loss_fn = TwoHotLoss.symexp()
+            >>> loss_fn.value_from_logits(torch.zeros(255)).item()
+            0.0
+            >>> loss_fn.transform_from_probs(loss_fn.transform_to_probs(torch.tensor([1e4])))
+            tensor([10000.])
+        """
+        return cls(centers=Support.symexp(num_bins, low=low, high=high), **kwargs)
 
     def forward(
         self,

@@ -16,6 +16,7 @@ as buffers. All tensors here are 1-D.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import numbers
 from collections.abc import Sequence
@@ -221,6 +222,8 @@ def transformed_edges(
 
     With :class:`~hlgauss_torch.transforms.SymlogTransform` the bins are narrow near 0 and wide
     for large magnitudes, a way to cover returns spanning orders of magnitude with few bins.
+    :meth:`Support.from_transform` builds the same edges as a support that remembers
+    ``transform``, so that HL-Gauss builds its Gaussian where these bins are uniform.
 
     Examples:
         >>> from hlgauss_torch.transforms import SymlogTransform
@@ -229,12 +232,33 @@ def transformed_edges(
         [-100.0, -9.05, 0.0, 9.05, 100.0]
     """
     check_range(min_value, max_value, num_bins)
-    lo = transform.forward(torch.tensor(float(min_value), dtype=torch.float64))
-    hi = transform.forward(torch.tensor(float(max_value), dtype=torch.float64))
-    grid = torch.linspace(float(lo), float(hi), num_bins + 1, dtype=torch.float64)
-    edges = transform.inverse(grid)
-    edges[0], edges[-1] = float(min_value), float(max_value)
-    return validate_support(edges.to(dtype), "transformed edges")
+    lo = float(transform.forward(torch.tensor(float(min_value), dtype=torch.float64)))
+    hi = float(transform.forward(torch.tensor(float(max_value), dtype=torch.float64)))
+    values = _grid_values(lo, hi, num_bins + 1, transform, min_value, max_value)
+    return validate_support(values.to(dtype), "transformed edges")
+
+
+def _grid_values(
+    u_lo: float, u_hi: float, n: int, transform: ValueTransform, lo: float, hi: float
+) -> Tensor:
+    """``transform.inverse(linspace(u_lo, u_hi, n))`` in float64, its ends set to ``lo, hi``.
+
+    A grid symmetric about 0 (``u_lo == -u_hi``, ``lo == -hi``) gives values that are exactly
+    symmetric (one half computed, the other its negation), so that a readout of symmetric
+    probabilities on them can be exactly 0.
+    """
+    with torch.device("cpu"):
+        grid = torch.linspace(u_lo, u_hi, n, dtype=torch.float64)
+        values = transform.inverse(grid).to(torch.float64)
+        values[0], values[-1] = float(lo), float(hi)
+        if u_lo == -u_hi and lo == -hi:
+            upper = values[n // 2 :].clone()
+            if n % 2:
+                upper[0] = 0.0  # the middle value
+                values = torch.cat([-upper[1:].flip(0), upper])
+            else:
+                values = torch.cat([-upper.flip(0), upper])
+    return values
 
 
 def return_range(
@@ -339,10 +363,27 @@ class Support:
     holds the support keeps copies on its own device as buffers. The derived numbers are
     Python floats, so that reading them never synchronises with a device.
 
+    **The uniform space.** Every support of edges has a space in which its bins are uniform,
+    its :attr:`grid` ``u_0 < ... < u_K`` with one width :attr:`grid_width`, and a map
+    :meth:`to_grid` of values into it (increasing, with ``to_grid(e_i) = u_i``):
+
+    * uniform edges: the values themselves (the identity, ``grid`` is ``None``);
+    * edges built from a transform ``f`` (:meth:`from_transform`, :meth:`symexp`, or
+      ``transform=`` with edges ``e_i = f^-1(u_i)``): ``f`` itself, ``u_i = f(e_i)``;
+    * any other increasing edges: the piecewise-linear map through the edges,
+      ``u = i + (y - e_i) / (e_{i+1} - e_i)`` for ``e_i <= y < e_{i+1}`` (bins of width 1),
+      extended linearly beyond the ends with the end bins' widths.
+
+    HL-Gauss builds its Gaussian there (see :class:`~hlgauss_torch.HLGaussLoss`), so that a
+    ``sigma`` of 0.75 grid widths puts the target's mass on about six bins everywhere.
+
     Args:
         values: The defining tensor (strictly increasing and finite), as the constructors
             below build it; prefer :meth:`uniform`, :meth:`from_edges` or :meth:`from_centers`.
         kind: ``"edges"`` or ``"centers"``: what ``values`` are.
+        transform: The map ``f`` (a :class:`~hlgauss_torch.transforms.ValueTransform`) in
+            which ``values`` are uniform, ``values = f^-1(linspace(...))``, if they were built
+            that way; checked against ``values`` (to the dtype's rounding).
 
     Examples:
         >>> s = Support.uniform(0.0, 1.0, 4)
@@ -355,12 +396,23 @@ class Support:
     """
 
     __slots__ = (
-        "_centers", "_edges", "_hi", "_kind", "_lo", "_mean", "_min", "_spacing", "_values",
+        "_centers", "_edges", "_grid", "_grid_width", "_hi", "_kind", "_lo", "_mean", "_min",
+        "_on_device", "_spacing", "_transform", "_values",
     )  # fmt: skip
 
-    def __init__(self, values: SupportLike, kind: SupportKind) -> None:
+    def __init__(
+        self, values: SupportLike, kind: SupportKind, *, transform: ValueTransform | None = None
+    ) -> None:
         if kind not in _MIN_ENTRIES:
             raise ValueError(f"kind must be 'edges' or 'centers', got {kind!r}")
+        if transform is not None and not (
+            callable(getattr(transform, "forward", None))
+            and callable(getattr(transform, "inverse", None))
+        ):
+            raise TypeError(
+                f"transform must have forward and inverse methods (e.g. SymlogTransform()), got "
+                f"{type(transform).__name__}"
+            )
         with torch.device("cpu"):  # never on an ambient meta or GPU default device
             t = validate_support(values, kind, min_size=_MIN_ENTRIES[kind]).cpu()
             if t.dtype != torch.float64:
@@ -376,6 +428,10 @@ class Support:
             self._min = float(widths.min())
             self._mean = float(v[-1] - v[0]) / widths.numel()
             self._spacing = _uniform_spacing(v, t.dtype)
+            self._transform = transform
+            self._on_device: dict[tuple[str, torch.device, torch.dtype], Tensor] = {}
+            uniform_width = self._mean if self._spacing is not None else None
+            self._grid, self._grid_width = _grid(v, t.dtype, kind, uniform_width, transform)
 
     @classmethod
     def uniform(
@@ -410,14 +466,119 @@ class Support:
         return cls(values, kind)
 
     @classmethod
-    def from_edges(cls, edges: SupportLike) -> Support:
-        """HL-Gauss bins from ``(K + 1,)`` strictly increasing, finite edges."""
-        return cls(edges, "edges")
+    def from_edges(cls, edges: SupportLike, *, transform: ValueTransform | None = None) -> Support:
+        """HL-Gauss bins from ``(K + 1,)`` strictly increasing, finite edges.
+
+        ``transform``: the map in which the edges are uniform, if they were built as
+        ``transform.inverse(linspace(...))`` (see the class's uniform space).
+        """
+        return cls(edges, "edges", transform=transform)
 
     @classmethod
-    def from_centers(cls, centers: SupportLike) -> Support:
+    def from_centers(
+        cls, centers: SupportLike, *, transform: ValueTransform | None = None
+    ) -> Support:
         """Two-Hot / C51 atoms from ``(K,)`` strictly increasing, finite centres."""
-        return cls(centers, "centers")
+        return cls(centers, "centers", transform=transform)
+
+    @classmethod
+    def from_transform(
+        cls,
+        min_value: float,
+        max_value: float,
+        num_bins: int,
+        transform: ValueTransform,
+        *,
+        kind: SupportKind = "edges",
+        dtype: torch.dtype = torch.float32,
+    ) -> Support:
+        """``num_bins`` bins on ``[min_value, max_value]``, uniform in ``transform``'s space.
+
+        The edges (or atoms) are ``f^-1(linspace(f(min_value), f(max_value), n))`` with
+        ``f = transform`` and ``n = K + 1`` (edges) or ``K`` (centres), computed in float64
+        and rounded once; the ends are exactly ``min_value`` and ``max_value``, and a range
+        symmetric about 0 gives exactly symmetric values. The support remembers ``transform``:
+        HL-Gauss builds its Gaussian in ``f``'s space.
+
+        Args:
+            min_value: Lower end (value units).
+            max_value: Upper end; must be > ``min_value``.
+            num_bins: Number of bins ``K >= 2``.
+            transform: An increasing map with an inverse, e.g.
+                :class:`~hlgauss_torch.transforms.SymlogTransform`.
+            kind: ``"edges"`` (HL-Gauss) or ``"centers"`` (Two-Hot, C51).
+            dtype: float32 (default) or float64.
+
+        Examples:
+            >>> from hlgauss_torch.transforms import SymlogTransform
+            >>> s = Support.from_transform(-3000.0, 3000.0, 101, SymlogTransform())
+            >>> s.is_uniform, round(s.grid_width, 4), s.transform
+            (False, 0.1585, SymlogTransform())
+        """
+        check_range(min_value, max_value, num_bins)
+        if kind not in _MIN_ENTRIES:
+            raise ValueError(f"kind must be 'edges' or 'centers', got {kind!r}")
+        f64 = torch.float64
+        u_lo = float(transform.forward(torch.tensor(float(min_value), dtype=f64)))
+        u_hi = float(transform.forward(torch.tensor(float(max_value), dtype=f64)))
+        if min_value == -max_value and abs(u_lo + u_hi) <= 1e-12 * abs(u_hi):
+            u_lo = -u_hi  # an odd transform: keep the grid exactly symmetric
+        n = int(num_bins) + (kind == "edges")
+        values = _grid_values(u_lo, u_hi, n, transform, min_value, max_value)
+        return cls(values.to(dtype), kind, transform=transform)
+
+    @classmethod
+    def symexp(
+        cls,
+        num_bins: int = 255,
+        *,
+        low: float = -20.0,
+        high: float = 20.0,
+        kind: SupportKind = "centers",
+        dtype: torch.dtype = torch.float32,
+    ) -> Support:
+        """Bins uniform in symlog space: DreamerV3's support for values of unknown scale.
+
+        ``symexp(linspace(low, high, n))`` with ``symexp(u) = sign(u) (exp(|u|) - 1)`` and
+        ``n = K`` atoms (``kind="centers"``, DreamerV3's Two-Hot: 255 atoms over
+        ``symexp(+-20) = +-4.85e8``) or ``K + 1`` edges (``kind="edges"``, for HL-Gauss),
+        computed in float64 and rounded once; a symmetric range gives exactly symmetric
+        values with 0 in the middle (odd ``n``). The bins are about ``0.16 (1 + |y|)`` wide
+        at ``y`` for the defaults: fine near 0 and covering every practical return, so no
+        range has to be chosen. Pair it with a zero-initialised output layer
+        (:class:`~hlgauss_torch.CategoricalHead` does that for this support), which makes
+        the first prediction exactly 0.
+
+        Args:
+            num_bins: Number of bins ``K >= 2`` (default 255, as DreamerV3).
+            low: Lower end in symlog units (default -20).
+            high: Upper end in symlog units (default 20); must be > ``low``.
+            kind: ``"centers"`` (default; Two-Hot, C51) or ``"edges"`` (HL-Gauss).
+            dtype: float32 (default) or float64.
+
+        References:
+            Hafner et al. 2023, "Mastering Diverse Domains through World Models",
+            arXiv 2301.04104 (symlog, symexp-spaced Two-Hot bins, zero-initialised output).
+
+        Examples:
+            >>> s = Support.symexp(255)
+            >>> s.num_bins, s.centers[127].item(), f"{s.max_value:.6g}"
+            (255, 0.0, '4.85165e+08')
+            >>> bool((s.centers == -s.centers.flip(0)).all())
+            True
+        """
+        from .transforms import SymlogTransform, symexp
+
+        check_range(low, high, num_bins)
+        if kind not in _MIN_ENTRIES:
+            raise ValueError(f"kind must be 'edges' or 'centers', got {kind!r}")
+        f64 = torch.float64
+        lo = float(symexp(torch.tensor(float(low), dtype=f64)))
+        hi = float(symexp(torch.tensor(float(high), dtype=f64)))
+        n = int(num_bins) + (kind == "edges")
+        transform = SymlogTransform()
+        values = _grid_values(float(low), float(high), n, transform, lo, hi)
+        return cls(values.to(dtype), kind, transform=transform)
 
     @property
     def kind(self) -> SupportKind:
@@ -484,6 +645,76 @@ class Support:
         """The uniform bin width (or atom spacing); ``None`` for non-uniform supports."""
         return self._spacing
 
+    @property
+    def transform(self) -> ValueTransform | None:
+        """The map in which the values are uniform, if the support was built with one."""
+        return self._transform
+
+    @property
+    def grid(self) -> Tensor | None:
+        """``(K + 1,)`` edges in the support's uniform space (a copy); ``None`` when uniform.
+
+        ``None`` as well for a support of centres, whose targets do not use it.
+        """
+        return None if self._grid is None else self._grid.clone()
+
+    @property
+    def grid_width(self) -> float:
+        """The bins' width in the uniform space (:attr:`spacing` for uniform bins).
+
+        For non-uniform bins, the grid's: in the transform's units, or 1 for the
+        piecewise-linear map.
+        """
+        return self._grid_width
+
+    def grid_on(self, device: torch.device | str, dtype: torch.dtype) -> Tensor:
+        """:attr:`grid` on ``device`` in ``dtype``, copied once per device and dtype.
+
+        Raises:
+            ValueError: For a support without a grid (uniform, or of centres).
+        """
+        if self._grid is None:
+            raise ValueError(f"{self!r} has no grid: its bins are uniform already")
+        return self._cached("grid", self._grid, torch.device(device), dtype)
+
+    def _cached(self, name: str, t: Tensor, device: torch.device, dtype: torch.dtype) -> Tensor:
+        key = (name, device, dtype)
+        out = self._on_device.get(key)
+        if out is None:
+            out = self._on_device[key] = t.to(device=device, dtype=dtype)
+        return out
+
+    def to_grid(self, y: Tensor, edges: Tensor | None = None) -> Tensor:
+        """Maps values ``y`` (any shape) into the support's uniform space (see the class).
+
+        Args:
+            y: Values in value units, floating point; NaN stays NaN and ``+-inf`` stays
+                ``+-inf``.
+            edges: The support's edges on ``y``'s device, if at hand (a module's buffer),
+                for the piecewise-linear map; else they are copied there once.
+
+        Returns:
+            ``u`` of ``y``'s shape and dtype, with ``to_grid(edges) = grid``.
+
+        Examples:
+            >>> s = Support.from_edges([0.0, 1.0, 3.0])
+            >>> s.to_grid(torch.tensor([0.5, 2.0, 4.0]))
+            tensor([0.5000, 1.5000, 2.5000])
+        """
+        if self._kind != "edges" or self._grid is None:
+            return y
+        if self._transform is not None:
+            return self._transform.forward(y).to(y.dtype)
+        if edges is None:
+            edges = self._cached("values", self._values, y.device, y.dtype)
+        e = edges.to(y.dtype)
+        k = e.numel() - 1
+        idx = torch.bucketize(torch.nan_to_num(y, nan=0.0).contiguous(), e[1:-1].contiguous())
+        idx = idx.clamp_(0, k - 1)
+        lo = e[idx]
+        width = e[idx + 1] - lo
+        return (y - lo) / width + idx.to(y.dtype)
+
     def grow(self, below: int = 0, above: int = 0) -> Support:
         """A support with ``below`` / ``above`` more bins of the same width at its ends.
 
@@ -522,13 +753,19 @@ class Support:
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, Support):
             return NotImplemented
-        return self._kind == other._kind and torch.equal(self._values, other._values)
+        return (
+            self._kind == other._kind
+            and torch.equal(self._values, other._values)
+            and self._transform == other._transform
+        )
 
     def __hash__(self) -> int:
-        return hash((self._kind, tuple(self._values.tolist())))
+        return hash((self._kind, tuple(self._values.tolist()), repr(self._transform)))
 
     def __repr__(self) -> str:
         shape = f"uniform, spacing={self._spacing:.6g}" if self._spacing else "non-uniform"
+        if self._transform is not None:
+            shape += f", transform={self._transform!r}"
         return (
             f"Support(kind={self._kind!r}, num_bins={self.num_bins}, min_value="
             f"{self.min_value:g}, max_value={self.max_value:g}, {shape})"
@@ -547,6 +784,41 @@ def _uniform_spacing(values: Tensor, dtype: torch.dtype) -> float | None:
     if float((values - ref).abs().max()) > tol:
         return None
     return (hi - lo) / (n - 1)
+
+
+def _grid(
+    values: Tensor,
+    dtype: torch.dtype,
+    kind: SupportKind,
+    uniform_width: float | None,
+    transform: ValueTransform | None,
+) -> tuple[Tensor | None, float]:
+    """The uniform space's edges (``None`` for uniform bins or centres) and their width.
+
+    ``values`` in float64; ``uniform_width`` the bins' width when they are uniform. With a
+    ``transform``, the grid is ``linspace(f(e_0), f(e_K), K + 1)`` after checking that
+    ``f(values)`` is that grid to ``dtype``'s rounding.
+    """
+    n = values.numel()
+    if transform is not None:
+        u = transform.forward(values).to(torch.float64)
+        if not bool(torch.isfinite(u).all()) or _uniform_spacing(u, dtype) is None:
+            raise ValueError(
+                f"the values are not uniform in {transform!r}'s space: pass transform= only "
+                "for values built as transform.inverse(linspace(...)) (Support.from_transform)"
+            )
+        lo, hi = float(u[0]), float(u[-1])
+    if uniform_width is not None or kind != "edges":
+        if transform is None:
+            mean = float(values[-1] - values[0]) / (n - 1)
+            width = uniform_width if uniform_width is not None else mean
+        else:
+            width = (hi - lo) / (n - 1)
+        return None, float(width)
+    if transform is None:  # the piecewise-linear map: bin i is [i, i + 1]
+        lo, hi = 0.0, float(n - 1)
+    grid = torch.linspace(lo, hi, n, dtype=torch.float64, device="cpu").to(dtype)
+    return grid, (hi - lo) / (n - 1)
 
 
 class SupportModule(torch.nn.Module):
@@ -664,7 +936,12 @@ class SupportModule(torch.nn.Module):
         current = self._buffers[defining]
         dtype = value.dtype if current is None else current.dtype
         try:
-            support = Support(value.detach().to("cpu", dtype), kind)
+            loaded = value.detach().to("cpu", dtype)
+            support = Support(loaded, kind)
+            transform = self._support.transform
+            if transform is not None:  # the same construction, if the loaded values fit it
+                with contextlib.suppress(ValueError):
+                    support = Support(loaded, kind, transform=transform)
             self._set_support(support, dtype=dtype)
         except (ValueError, TypeError) as e:
             errors.append(f"cannot load {prefix}{defining} into {type(self).__name__}: {e}")

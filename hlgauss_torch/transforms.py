@@ -216,6 +216,12 @@ class SymlogTransform:
         """Applies :func:`symexp`."""
         return symexp(x)
 
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, SymlogTransform)
+
+    def __hash__(self) -> int:
+        return hash("SymlogTransform")
+
     def __repr__(self) -> str:
         return "SymlogTransform()"
 
@@ -240,6 +246,12 @@ class HTransform:
     def inverse(self, x: Tensor) -> Tensor:
         """Applies :func:`h_inverse`."""
         return h_inverse(x, self.eps)
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, HTransform) and other.eps == self.eps
+
+    def __hash__(self) -> int:
+        return hash(("HTransform", self.eps))
 
     def __repr__(self) -> str:
         return f"HTransform(eps={self.eps})"

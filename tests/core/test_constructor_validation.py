@@ -89,7 +89,7 @@ def test_custom_support_is_copied() -> None:
     loss = HLGaussLoss(edges=edges)
     edges[0] = -100.0
     assert loss.edges[0] == 0.0
-    assert loss.sigma == pytest.approx(0.75 * 2.0)  # mean width for custom edges
+    assert loss.sigma == pytest.approx(0.75)  # in bins: custom edges' uniform space
     torch.testing.assert_close(loss.centers, torch.tensor([0.5, 2.0, 4.5]))
 
 

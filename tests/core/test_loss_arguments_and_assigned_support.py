@@ -93,10 +93,14 @@ def test_narrowest_accepted_sigma_gives_finite_losses_and_distributions(
 
 @backend_independent
 def test_custom_edges_check_sigma_against_the_smallest_bin() -> None:
+    # non-uniform edges: sigma is in bins (their uniform space), checked against 1 bin
     edges = torch.tensor([0.0, 1e-3, 1.0, 2.0])
-    HLGaussLoss(edges=edges, sigma=2e-9)
-    with pytest.raises(ValueError, match=r"bins 0\.001 wide"):
-        HLGaussLoss(edges=edges, sigma=2e-10)
+    HLGaussLoss(edges=edges, sigma=2e-6)
+    with pytest.raises(ValueError, match=r"bins 1 wide"):
+        HLGaussLoss(edges=edges, sigma=2e-7)
+    HLGaussLoss(0.0, 1.0, 1000, sigma=2e-9)
+    with pytest.raises(ValueError, match=r"too small for bins 0\.000999"):
+        HLGaussLoss(0.0, 1.0, 1000, sigma=2e-10)
 
 
 # ------------------------------------------------------------------------------------------
