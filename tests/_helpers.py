@@ -25,7 +25,8 @@ backend_independent = pytest.mark.parametrize(
 
 #: The ``Tensor`` methods that copy values to the host: each is a device sync on a GPU.
 #: ``bool``/``float``/``int``/``index`` conversions, ``item`` and the copies to the CPU
-#: (``cpu``, ``to`` a CPU device, ``tolist``, ``numpy``, ``__array__``).
+#: (``cpu``, ``tolist``, ``numpy``, ``__array__``). ``.to(device)`` is left out: on a CPU
+#: test its device is the CPU whether or not the code means the host.
 HOST_READS = frozenset(
     (
         "item",
@@ -47,24 +48,21 @@ def _in_package(filename: str) -> bool:
     return "hlgauss_torch" in filename and f"{os.sep}native{os.sep}" not in filename
 
 
-def _to_cpu(args: Sequence[Any], kwargs: Mapping[str, Any]) -> bool:
-    """Whether a ``Tensor.to`` call names the CPU as its device."""
-    for value in (*args[1:], kwargs.get("device")):
-        if isinstance(value, (str, torch.device)) and torch.device(value).type == "cpu":
-            return True
-    return False
-
-
-_TORCH = os.path.dirname(torch.__file__) + os.sep
+#: torch's files between a ``Tensor`` method written in Python and the mode
+_DISPATCH_FILES = frozenset(
+    os.path.join(os.path.dirname(torch.__file__), name) for name in ("overrides.py", "_tensor.py")
+)
 
 
 def _caller() -> Any:
-    """The code object of the first frame outside torch (methods written in Python, such as
-    ``Tensor.__array__``, reach the mode through torch's own frames)."""
+    """The frame that called the ``Tensor`` method: methods written in Python (such as
+    ``Tensor.__array__``) reach the mode through ``torch/_tensor.py`` and
+    ``torch/overrides.py``, whose frames are skipped; any other file is the caller (torch's
+    optimizers reading a step count are torch's reads, not the caller's)."""
     frame = sys._getframe(2)
-    while frame.f_back is not None and frame.f_code.co_filename.startswith(_TORCH):
+    while frame.f_back is not None and frame.f_code.co_filename in _DISPATCH_FILES:
         frame = frame.f_back
-    return frame.f_code
+    return frame
 
 
 class HostSyncCounter(TorchFunctionMode):
@@ -73,7 +71,7 @@ class HostSyncCounter(TorchFunctionMode):
     A ``TorchFunctionMode`` sees every ``Tensor`` method called from Python, on any device;
     a ``TorchDispatchMode`` would see ``item`` and the scalar conversions
     (``aten._local_scalar_dense``) but not ``tolist``, ``numpy`` or ``cpu`` of a CPU tensor,
-    which dispatch no operator. The caller is the first frame outside torch's own code.
+    which dispatch no operator.
 
     Args:
         where: takes the calling frame's file name; True counts the call. By default,
@@ -101,11 +99,11 @@ class HostSyncCounter(TorchFunctionMode):
     ) -> Any:
         kwargs = kwargs or {}
         name = getattr(func, "__name__", "")
-        if name in HOST_READS or (name == "to" and _to_cpu(args, kwargs)):
+        if name in HOST_READS:
             caller = _caller()
-            if self.where(caller.co_filename):
+            if self.where(caller.f_code.co_filename):
                 self.count += 1
-                self.calls.append(f"{name} in {caller.co_filename}:{caller.co_name}")
+                self.calls.append(f"{name} at {caller.f_code.co_filename}:{caller.f_lineno}")
         return func(*args, **kwargs)
 
     def reset(self) -> None:

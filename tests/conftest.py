@@ -17,7 +17,7 @@ def pytest_addoption(parser: pytest.Parser) -> None:
     parser.addoption(
         "--slow",
         action="store_true",
-        help="also run the large budgets (tests/test_differential.py's many more cases)",
+        help="also run the large budgets (tests/core/test_differential.py's many more cases)",
     )
 
 

@@ -1,5 +1,7 @@
-"""Strided inputs, weight gradients, second derivatives, torch.func, tracing, no-grad work and
-the pure path's edge values, on both backends and on both sides of the backend thresholds.
+"""Column-major target probabilities, a meta-gradient, torch.func's errors, tracing, no-grad
+work and the pure path's edge values, on both backends and on both sides of the backend
+thresholds (every loss's layouts, weight gradients, second derivatives and torch.func
+transforms at every size are in test_differential.py).
 
 References are float64 plain autograd: ``CE = -sum_i p_i log_softmax(l)_i`` against the
 target distribution (``transform_to_probs``, tested on its own against mpmath elsewhere),
@@ -25,17 +27,9 @@ from hlgauss_torch._backend import THRESHOLDS
 pytestmark = pytest.mark.usefixtures("loss_backend")
 
 K = 51
-# rows of K = 51 logits on both sides of NATIVE_MIN_LOGITS (16K) and DENSE_MAX_LOGITS (64K)
-BELOW_NATIVE, ABOVE_NATIVE = (
-    (THRESHOLDS["NATIVE_MIN_LOGITS"] - 1) // K,
-    THRESHOLDS["NATIVE_MIN_LOGITS"] // K + 1,
-)
-BELOW_DENSE, ABOVE_DENSE = (
-    THRESHOLDS["DENSE_MAX_LOGITS"] // K,
-    THRESHOLDS["DENSE_MAX_LOGITS"] // K + 1,
-)
-ROWS = (8, BELOW_NATIVE, ABOVE_NATIVE, BELOW_DENSE, ABOVE_DENSE)
-ABOVE_ROW_MAX = THRESHOLDS["NATIVE_ROW_MAX_LOGITS"] // K + 1  # HL-Gauss's native window-edges path
+# rows of K = 51 logits above NATIVE_MIN_LOGITS (16K) and DENSE_MAX_LOGITS (64K)
+ABOVE_NATIVE = THRESHOLDS["NATIVE_MIN_LOGITS"] // K + 1
+ABOVE_DENSE = THRESHOLDS["DENSE_MAX_LOGITS"] // K + 1
 KINDS = ("hl_gauss", "two_hot", "c51")
 
 
@@ -79,26 +73,9 @@ def _close(actual: Tensor, expected: Tensor, rtol: float = 3e-5) -> None:
 
 
 # --------------------------------------------------------------------------------------------
-# column-major and other strided inputs
+# column-major target probabilities (the losses' layouts and a weight's gradient at every size
+# are in test_differential.py's grid)
 # --------------------------------------------------------------------------------------------
-
-
-@pytest.mark.parametrize("rows", ROWS)
-@pytest.mark.parametrize("kind", KINDS)
-def test_transposed_logits_and_target_probabilities_match_contiguous(kind: str, rows: int) -> None:
-    g = torch.Generator().manual_seed(rows)
-    loss_fn = _loss(kind)
-    second, p = _target(kind, loss_fn, rows, g)
-    logits = torch.randn(K, rows, generator=g).t().requires_grad_()  # column-major
-    if kind == "c51":
-        second = second.t().contiguous().t()  # column-major target probabilities too
-        assert not second.is_contiguous()
-    out = loss_fn(logits, second)
-    (grad,) = torch.autograd.grad(out, logits)
-    x = logits.detach().double().requires_grad_()
-    expected = _ref(x, p, "mean")
-    _close(out, expected)
-    _close(grad, torch.autograd.grad(expected, x)[0])
 
 
 @pytest.mark.parametrize("reduction", ["mean", "none"])
@@ -112,61 +89,8 @@ def test_cross_entropy_with_transposed_probabilities(rows: int, reduction: str) 
 
 
 # --------------------------------------------------------------------------------------------
-# a weight that requires grad
+# second derivatives through a training step
 # --------------------------------------------------------------------------------------------
-
-
-@pytest.mark.parametrize("rows", (*ROWS, ABOVE_ROW_MAX))
-@pytest.mark.parametrize("reduction", ["mean", "sum"])
-@pytest.mark.parametrize("kind", KINDS)
-def test_weight_that_requires_grad_gets_its_gradient(kind: str, reduction: str, rows: int) -> None:
-    if rows == ABOVE_ROW_MAX and kind != "hl_gauss":
-        pytest.skip("the window-edges path is HL-Gauss's")
-    g = torch.Generator().manual_seed(rows)
-    loss_fn = _loss(kind, reduction)
-    second, p = _target(kind, loss_fn, rows, g)
-    logits = torch.randn(rows, K, generator=g, requires_grad=True)
-    weight = torch.rand(rows, generator=g, requires_grad=True)
-    mask = torch.rand(rows, generator=g) < 0.8
-    out = loss_fn(logits, second, weight=weight, mask=mask)
-    gl, gw = torch.autograd.grad(out, [logits, weight])
-    x = logits.detach().double().requires_grad_()
-    w = weight.detach().double().requires_grad_()
-    expected = _ref(x, p, reduction, w, mask)
-    el, ew = torch.autograd.grad(expected, [x, w])
-    _close(out, expected)
-    _close(gl, el)
-    _close(gw, ew)  # d loss / d w_n: the row's loss (over the count for a mean)
-
-
-# --------------------------------------------------------------------------------------------
-# second derivatives
-# --------------------------------------------------------------------------------------------
-
-
-@pytest.mark.parametrize("rows", (*ROWS, ABOVE_ROW_MAX))
-@pytest.mark.parametrize("kind", KINDS)
-def test_hessian_vector_products_match_float64_autograd(kind: str, rows: int) -> None:
-    if rows == ABOVE_ROW_MAX and kind != "hl_gauss":
-        pytest.skip("the window-edges path is HL-Gauss's")
-    g = torch.Generator().manual_seed(rows + 1)
-    loss_fn = _loss(kind, "sum")
-    second, p = _target(kind, loss_fn, rows, g)
-    logits = torch.randn(rows, K, generator=g, requires_grad=True)
-    v = torch.randn(rows, K, generator=g)
-    (grad,) = torch.autograd.grad(loss_fn(logits, second), logits, create_graph=True)
-    (hvp,) = torch.autograd.grad((grad * v).sum(), logits, allow_unused=True)
-    assert hvp is not None  # the gradient depends on the logits
-    x = logits.detach().double().requires_grad_()
-    (eg,) = torch.autograd.grad(_ref(x, p, "sum"), x, create_graph=True)
-    (ehvp,) = torch.autograd.grad((eg * v.double()).sum(), x)
-    _close(grad, eg)
-    _close(hvp, ehvp, 1e-4)
-    # .backward() through the gradient (a gradient penalty) gives the same
-    logits.grad = None
-    (grad,) = torch.autograd.grad(loss_fn(logits, second), logits, create_graph=True)
-    (grad * v).sum().backward()
-    _close(logits.grad, ehvp, 1e-4)  # type: ignore[arg-type]
 
 
 def _mlp(params: list[Tensor], x: Tensor) -> Tensor:
@@ -201,25 +125,6 @@ def test_maml_meta_gradient_matches_float64_autograd(kind: str, batch: int) -> N
 # --------------------------------------------------------------------------------------------
 # torch.func
 # --------------------------------------------------------------------------------------------
-
-
-@pytest.mark.parametrize("rows", [8, ABOVE_NATIVE, ABOVE_DENSE])
-@pytest.mark.parametrize("kind", KINDS)
-def test_torch_func_grad_vmap_and_jacrev(kind: str, rows: int) -> None:
-    g = torch.Generator().manual_seed(rows + 2)
-    loss_fn = _loss(kind, validate_args=False) if kind != "c51" else _loss(kind)
-    second, p = _target(kind, loss_fn, rows, g)
-    logits = torch.randn(rows, K, generator=g)
-    x = logits.double().requires_grad_()
-    expected = _ref(x, p, "mean")
-    (eg,) = torch.autograd.grad(expected, x)
-    _close(torch.func.grad(lambda t: loss_fn(t, second))(logits), eg)
-    _close(torch.func.jacrev(lambda t: loss_fn(t, second))(logits), eg)
-    half = rows // 2
-    stacked = torch.stack([logits[:half], logits[half : 2 * half]])
-    targets = torch.stack([second[:half], second[half : 2 * half]])
-    out = torch.func.vmap(loss_fn)(stacked, targets)
-    _close(out, torch.stack([_ref(x[:half], p[:half], "mean"), _ref(x[half:], p[half:], "mean")]))
 
 
 @pytest.mark.parametrize("rows", [8, ABOVE_DENSE])

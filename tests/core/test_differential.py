@@ -255,10 +255,56 @@ def _threshold_cases(rng: random.Random, repeats: int) -> list[Case]:
     return cases
 
 
+#: the loss families checked at every size of :data:`GRID_ROWS` in every autograd mode
+GRID_FAMILIES = ("hl_gauss", "two_hot", "c51")
+#: rows of 51 logits on both sides of NATIVE_MIN_LOGITS and DENSE_MAX_LOGITS
+GRID_ROWS = (
+    8,
+    (THRESHOLDS["NATIVE_MIN_LOGITS"] - 1) // 51,
+    THRESHOLDS["NATIVE_MIN_LOGITS"] // 51 + 1,
+    THRESHOLDS["DENSE_MAX_LOGITS"] // 51,
+    THRESHOLDS["DENSE_MAX_LOGITS"] // 51 + 1,
+)
+#: HL-Gauss's native window-edges path
+GRID_ROWS_HL_GAUSS = (*GRID_ROWS, THRESHOLDS["NATIVE_ROW_MAX_LOGITS"] // 51 + 1)
+GRID_MODES = ("create_graph", "func_grad", "vmap", "jacrev")
+
+
+def _grid_cases(rng: random.Random) -> list[Case]:
+    """Every family of :data:`GRID_FAMILIES` on both backends at every size of
+    :data:`GRID_ROWS`: value, gradient, a weight's gradient and second derivatives of
+    column-major logits under a mask (``create_graph``), and ``torch.func.grad``, ``vmap`` and
+    ``jacrev`` of the mean loss."""
+    cases = []
+    for family in GRID_FAMILIES:
+        rows_list = GRID_ROWS_HL_GAUSS if family == "hl_gauss" else GRID_ROWS
+        for backend in ("native", "torch"):
+            for i, rows in enumerate(rows_list):
+                for mode in GRID_MODES:
+                    case = _draw(rng, family, backend, "clip", rows=rows, bins=51)
+                    second = mode == "create_graph"
+                    cases.append(
+                        dataclasses.replace(
+                            case,
+                            mode=mode,
+                            dtype="float32",
+                            layout="transposed" if second else "contiguous",
+                            reduction=("mean", "sum")[i % 2] if second else "mean",
+                            weight="grad" if second else "none",
+                            mask=second,
+                            validate=False,
+                            hostile=False,
+                        )
+                    )
+    return cases
+
+
 def _cases(budget: str) -> list[Case]:
     rng = random.Random(SEED)
     repeats, random_cases = (1, 48) if budget == "default" else (4, 400)
     cases = _threshold_cases(rng, repeats)
+    if budget == "default":
+        cases += _grid_cases(random.Random(SEED + 2))
     cases += [_draw(rng) for _ in range(random_cases)]
     cases.append(_draw(random.Random(SEED + 1), "hl_gauss", rows=4, bins=11))
     cases[-1] = dataclasses.replace(cases[-1], mode="compile", layout="btk")
@@ -751,3 +797,19 @@ def test_every_mode_layout_and_dtype_is_drawn() -> None:
     assert {c.dtype for c in DEFAULT_CASES} == set(DTYPES)
     assert {c.family for c in DEFAULT_CASES} == set(LOSSES + READOUTS)
     assert {c.weight for c in DEFAULT_CASES} == {"none", "plain", "grad"}
+
+
+def test_every_loss_is_checked_at_every_size_in_every_autograd_mode() -> None:
+    for family in GRID_FAMILIES:
+        rows_list = GRID_ROWS_HL_GAUSS if family == "hl_gauss" else GRID_ROWS
+        for backend in ("native", "torch"):
+            for rows in rows_list:
+                drawn = {
+                    (c.mode, c.layout, c.weight, c.mask)
+                    for c in DEFAULT_CASES
+                    if (c.family, c.backend, c.rows, c.bins, c.validate)
+                    == (family, backend, rows, 51, False)
+                }
+                assert ("create_graph", "transposed", "grad", True) in drawn, (family, rows)
+                for mode in ("func_grad", "vmap", "jacrev"):
+                    assert any(d[0] == mode for d in drawn), (family, backend, rows, mode)

@@ -21,8 +21,6 @@ READS: dict[str, str] = {
     "index": "[0, 1][t.long()]",
     "tolist": "t.tolist()",
     "cpu": "t.cpu()",
-    "to_cpu": "t.to('cpu')",
-    "to_cpu_device": "t.to(device=torch.device('cpu'))",
     "numpy": "t.numpy()",
     "array": "np.asarray(t)",
 }
