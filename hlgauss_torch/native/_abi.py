@@ -1,7 +1,7 @@
 """The kernels' binary interface: the ABI version and every entry point's C signature.
 
-The one Python copy of ``kernels.c``'s prototypes; ``tests/test_native_abi.py`` parses the C
-source and fails when the two disagree (a wrong arity or type through ``ctypes`` is undefined
+The one Python copy of ``kernels.c``'s prototypes; ``tests/native/test_native_abi.py`` parses
+the C source and fails when the two disagree (a wrong arity or type through ``ctypes`` is undefined
 behaviour, not an error). Bump :data:`ABI_VERSION` together with ``hlg_abi_version()`` in
 ``kernels.c`` whenever a signature changes: a stale build then refuses to load.
 """
