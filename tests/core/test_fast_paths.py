@@ -46,7 +46,13 @@ def _reference_probs(name: str, loss: torch.nn.Module, y: torch.Tensor) -> torch
     support = (loss.edges if name.startswith("hl") else loss.centers).double().tolist()
     if name.startswith("hl"):
         mode = "truncate" if "truncate" in name else "clip"
-        rows = [hl_gauss_ref(v, support, loss.sigma, mode) for v in y.tolist()]
+        values = y.tolist()
+        if not loss.support.is_uniform:  # the Gaussian lives on the map e_i -> i, sigma in bins
+            e = np.asarray(support)
+            idx = np.clip(np.searchsorted(e, values, side="right") - 1, 0, len(e) - 2)
+            values = [i + (v - e[i]) / (e[i + 1] - e[i]) for v, i in zip(values, idx)]
+            support = list(range(len(e)))
+        rows = [hl_gauss_ref(v, support, loss.sigma, mode) for v in values]
     else:
         rows = [two_hot_ref(v, support) for v in y.tolist()]
     return torch.tensor(np.stack(rows))
