@@ -86,9 +86,9 @@ def cartpole_dqn_at_top_of_support(**support: float) -> HLGaussDQN:
     return model
 
 
-def test_dqn_on_cartpole_with_the_default_support_warns_and_suggests_the_returns_range() -> None:
+def test_dqn_on_cartpole_with_the_papers_support_warns_and_suggests_the_returns_range() -> None:
     # Q at the top of [-10, 10] makes TD targets of 1 + 0.99 * 9.9 > 10, as training does
-    model = cartpole_dqn_at_top_of_support()
+    model = cartpole_dqn_at_top_of_support(v_min=-10.0, v_max=10.0)
     messages, collector = train_collecting(model, 96)
     assert len(messages) == 1  # the 1st offending call, not the 2nd to 9th
     message = messages[0]
@@ -124,9 +124,17 @@ def test_scalar_losses_do_not_warn() -> None:  # they do not clip their targets
     assert model.out_of_support is None  # nothing was clipped to report
 
 
-def test_ppo_on_cartpole_with_the_default_support_warns_and_suggests_the_returns_range() -> None:
+def test_ppo_on_cartpole_with_the_papers_support_warns_and_suggests_the_returns_range() -> None:
     model = HLGaussPPO(
-        "MlpPolicy", "CartPole-v1", n_steps=128, batch_size=64, n_epochs=1, seed=0, gamma=0.99
+        "MlpPolicy",
+        "CartPole-v1",
+        n_steps=128,
+        batch_size=64,
+        n_epochs=1,
+        seed=0,
+        gamma=0.99,
+        v_min=-10.0,
+        v_max=10.0,
     )
     messages, collector = train_collecting(model, 128)
     assert len(messages) == 1 and "HLGaussPPO" in messages[0]
@@ -143,7 +151,7 @@ def test_ppo_on_cartpole_with_the_default_support_warns_and_suggests_the_returns
     assert train_collecting(well_sized, 128)[0] == []
 
 
-def test_sac_on_pendulum_with_the_default_support_warns_and_suggests_the_returns_range() -> None:
+def test_sac_on_pendulum_with_the_papers_support_warns_and_suggests_the_returns_range() -> None:
     model = HLGaussSAC(
         "MlpPolicy",
         "Pendulum-v1",
@@ -152,6 +160,8 @@ def test_sac_on_pendulum_with_the_default_support_warns_and_suggests_the_returns
         buffer_size=500,
         policy_kwargs=dict(net_arch=[16]),
         seed=0,
+        v_min=-10.0,
+        v_max=10.0,
     )
     messages, collector = train_collecting(model, 40)
     assert len(messages) == 1 and "HLGaussSAC" in messages[0]
@@ -221,7 +231,7 @@ def test_suggested_support_is_round_and_covers_the_range(
 
 
 def test_dqn_monitor_is_rebuilt_on_load(tmp_path: Any) -> None:
-    model = cartpole_dqn_at_top_of_support()
+    model = cartpole_dqn_at_top_of_support(v_min=-10.0, v_max=10.0)
     train_collecting(model, 96)
     assert model.out_of_support is not None and model.out_of_support.offending_calls >= 1
     model.save(tmp_path / "m")

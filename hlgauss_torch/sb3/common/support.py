@@ -9,19 +9,24 @@ trained on the same support.
 
 from __future__ import annotations
 
-from typing import Any, Literal
+import math
+from typing import Any, Literal, cast
 
+import numpy as np
 import torch as th
 from stable_baselines3.common.save_util import load_from_zip_file
 from torch import nn
 
 from ..._validation import check_choice
+from ...growth import SupportGrower, SupportGrowth, grow_support, support_from_rewards
 from ...heads import CategoricalHead
 from ...losses import C51Loss, HLGaussLoss, TwoHotLoss
-from .out_of_support import OutOfSupportMonitor
+from ...support import Support
+from .out_of_support import OUT_OF_SUPPORT_WARN_FRACTION, OutOfSupportMonitor
 
 __all__ = [
     "CATEGORICAL_LOSSES",
+    "DEFAULT_MAX_BINS_FACTOR",
     "DEFAULT_NUM_BINS",
     "DEFAULT_SIGMA_RATIO",
     "DEFAULT_V_MAX",
@@ -38,6 +43,8 @@ DEFAULT_V_MIN = -10.0
 DEFAULT_V_MAX = 10.0
 DEFAULT_NUM_BINS = 51
 DEFAULT_SIGMA_RATIO = 0.75
+#: Without ``max_bins``, an automatic support grows to at most this many times its bins.
+DEFAULT_MAX_BINS_FACTOR = 5
 
 #: The losses of ``HLGaussDQN``: three cross-entropies on a categorical Q-network, then the
 #: switch's off position, SB3's DQN (``"huber"``) and the paper's regression baseline
@@ -48,6 +55,7 @@ LOSSES: tuple[str, ...] = ("hl_gauss", "two_hot", "c51", "mse", "huber")
 CATEGORICAL_LOSSES: tuple[str, ...] = ("hl_gauss", "two_hot", "c51")
 
 _SUPPORT_KEYS = ("v_min", "v_max", "num_bins")
+_CATEGORICAL = (HLGaussLoss, TwoHotLoss, C51Loss)
 
 
 def resolve_support(
@@ -88,6 +96,21 @@ def resolve_support(
             )
         values.append(top if top is not None else inner if inner is not None else defaults[name])
     return kwargs, values[0], values[1], values[2]
+
+
+def support_is_automatic(
+    policy_kwargs: dict[str, Any] | None, v_min: float | None, v_max: float | None
+) -> bool:
+    """Whether neither ``v_min`` nor ``v_max`` is given (as an argument or in ``policy_kwargs``).
+
+    Examples:
+        >>> support_is_automatic({"net_arch": [64]}, None, None)
+        True
+        >>> support_is_automatic({"v_max": 100.0}, None, None)
+        False
+    """
+    kwargs = policy_kwargs or {}
+    return v_min is None and v_max is None and "v_min" not in kwargs and "v_max" not in kwargs
 
 
 def make_loss(
@@ -167,6 +190,19 @@ class CategoricalAlgorithm:
     then the policy on the loss's support (the one place it reaches the networks), then the
     out-of-support record. :meth:`set_parameters` (which ``load`` calls) refuses
     networks saved on another support.
+
+    Without ``v_min`` and ``v_max`` (``auto_support``), the model keeps its support itself:
+    from the environment's ``reward_range`` where it is finite (at construction), else from
+    the rewards of the first rollout (at the first ``train()`` call), it sets ``num_bins``
+    bins over the return bounds padded by 5 HL-Gauss sigmas
+    (:func:`~hlgauss_torch.growth.support_from_rewards`); then, whenever more than 1 % of a
+    ``train()`` call's targets lie outside the support, it grows the support exactly
+    (:meth:`grow_support`: bins of the same width, no prediction changed) to cover them with
+    4 bins to spare, up to ``max_bins`` bins, past which the targets are clipped and
+    :class:`~hlgauss_torch.sb3.OutOfSupportWarning` warns as for an explicit support.
+    ``v_min``, ``v_max`` and ``num_bins`` always hold the current support, and
+    ``support_history`` each change: ``(num_timesteps, v_min, v_max, num_bins)``. Both are
+    saved, so a model loads on the support it grew to.
     """
 
     loss: str
@@ -177,10 +213,29 @@ class CategoricalAlgorithm:
     sigma_ratio: float
     policy: nn.Module
     policy_kwargs: dict[str, Any]
+    auto_support: bool
+    max_bins: int
+    support_history: list[tuple[int, float, float, int]]
+    _support_values: list[float] | None
     _loss_fn: nn.Module | None
     _out_of_support: OutOfSupportMonitor
     #: what the monitor calls the targets, e.g. ``"TD targets"``
     _targets_name = "targets"
+
+    def _init_support(self, auto: bool, max_bins: int | None) -> None:
+        """Records whether the model keeps its support itself, and the cap of its growth.
+
+        Raises:
+            ValueError: For a ``max_bins`` below ``num_bins``.
+            TypeError: For a ``max_bins`` that is not an integer.
+        """
+        self.auto_support = bool(auto) and self.loss in CATEGORICAL_LOSSES
+        if max_bins is None:
+            max_bins = DEFAULT_MAX_BINS_FACTOR * int(self.num_bins)
+        SupportGrower(max_bins).check(int(self.num_bins))
+        self.max_bins = int(max_bins)
+        self.support_history = []
+        self._support_values = None  # the exact bins once they differ from linspace's
 
     def _make_loss(self) -> nn.Module | None:
         """The algorithm's loss on its support (:func:`make_loss`)."""
@@ -188,11 +243,27 @@ class CategoricalAlgorithm:
             self.loss, self.v_min, self.v_max, self.num_bins, self.sigma, self.sigma_ratio
         )
 
+    def _loss_on_support(self) -> nn.Module | None:
+        """:meth:`_make_loss`, on the exact bins the support grew to (saved with the model)."""
+        loss = self._make_loss()
+        values = getattr(self, "_support_values", None)
+        if isinstance(loss, _CATEGORICAL) and values is not None:
+            support = loss.support
+            loss.support = Support(th.tensor(values, dtype=support.dtype), support.kind)
+        return loss
+
+    def _categorical_loss(self) -> HLGaussLoss | TwoHotLoss | C51Loss:
+        """The loss, for the categorical losses (which have a support)."""
+        loss = self._loss_fn
+        if not isinstance(loss, _CATEGORICAL):
+            raise ValueError(f"loss={self.loss!r} trains no categorical head: it has no support")
+        return loss
+
     def _setup_model(self) -> None:
         # load() passes the saved policy class: checked here, not only in __init__
         policy_class = self.policy_aliases["MlpPolicy"]  # type: ignore[attr-defined]
         check_policy(type(self).__name__, self.policy_class, policy_class)  # type: ignore[attr-defined]
-        self._loss_fn = self._make_loss()
+        self._loss_fn = self._loss_on_support()
         kwargs = self.policy_kwargs
         if self._loss_fn is not None:
             # the policy's heads get the loss's support itself (validated once, by the loss);
@@ -207,6 +278,153 @@ class CategoricalAlgorithm:
         self._out_of_support = OutOfSupportMonitor(
             type(self).__name__, self._targets_name, self.v_min, self.v_max
         )
+        # a saved history comes back from JSON as lists
+        self.support_history = [
+            (int(t), float(lo), float(hi), int(k)) for t, lo, hi, k in self.support_history
+        ]
+        if self.auto_support and not self.support_history:
+            bounds = self._env_reward_range()
+            if bounds is not None:
+                self._set_initial_support(*bounds)
+
+    # ---- the support: picked, grown, logged ----------------------------------------------
+
+    def _support_parts(
+        self,
+    ) -> tuple[CategoricalHead, list[nn.Module], list[th.optim.Optimizer]]:
+        """The head that grows, the modules that follow it and the optimizers holding it."""
+        raise NotImplementedError
+
+    def _support_heads(self) -> list[CategoricalHead]:
+        head, copies, _ = self._support_parts()
+        return [head, *(m for m in copies if isinstance(m, CategoricalHead))]
+
+    def _env_reward_range(self) -> tuple[float, float] | None:
+        """The environment's ``reward_range`` if it has one with finite bounds."""
+        env = getattr(self, "env", None)
+        if env is None:
+            return None
+        try:
+            ranges = env.get_attr("reward_range")
+        except AttributeError:
+            return None
+        try:
+            low = min(float(r[0]) for r in ranges)
+            high = max(float(r[1]) for r in ranges)
+        except (TypeError, ValueError, IndexError):
+            return None
+        if not (math.isfinite(low) and math.isfinite(high)) or low > high:
+            return None
+        return low, high
+
+    def _set_initial_support(self, reward_min: float, reward_max: float) -> None:
+        """Puts the support on the padded return bounds of rewards in the given range."""
+        gamma = float(self.gamma)  # type: ignore[attr-defined]
+        v_min, v_max = support_from_rewards(
+            reward_min, reward_max, gamma, int(self.num_bins), sigma_ratio=self.sigma_ratio
+        )
+        self.v_min, self.v_max = v_min, v_max
+        self._support_values = None
+        self._loss_fn = cast(nn.Module, self._loss_on_support()).to(self.device)  # type: ignore[attr-defined]
+        support = self._categorical_loss().support
+        for head in self._support_heads():
+            head.support = support
+        self._support_changed()
+
+    def _pick_support(self, rewards: np.ndarray) -> None:
+        """At the first ``train()`` call of an automatic support: from the rewards seen."""
+        if not self.auto_support or self.support_history:
+            return
+        finite = rewards[np.isfinite(rewards)]
+        if finite.size:
+            self._set_initial_support(float(finite.min()), float(finite.max()))
+
+    def grow_support(self, below: int = 0, above: int = 0, *, logits: Any = None) -> SupportGrowth:
+        """Adds ``below`` / ``above`` bins of the support's width, changing no prediction.
+
+        The loss, the online and target heads and the optimizer's state grow together
+        (:func:`hlgauss_torch.grow_support`); ``v_min``, ``v_max``, ``num_bins`` and
+        ``support_history`` record it, so the model saves and loads on the grown support.
+
+        Args:
+            below: Bins to add under ``v_min``.
+            above: Bins to add over ``v_max``.
+            logits: Reference logits of inputs the networks see (see
+                :func:`hlgauss_torch.grow_support`); by default the heads' biases.
+
+        Examples:
+            >>> from hlgauss_torch.sb3 import HLGaussDQN
+            >>> model = HLGaussDQN("MlpPolicy", "CartPole-v1", v_min=0.0, v_max=100.0)
+            >>> model.grow_support(above=10).num_bins, model.v_max
+            (61, 119.6078...)
+        """
+        loss = self._categorical_loss()
+        head, copies, optimizers = self._support_parts()
+        growth = grow_support(
+            loss,
+            head,
+            below=below,
+            above=above,
+            optimizers=optimizers,
+            copies=copies,
+            logits=logits,
+        )
+        if growth.below or growth.above:
+            self._support_values = loss.support.values.tolist()
+            self._support_changed()
+        return growth
+
+    def _support_changed(self) -> None:
+        """Records the loss's support as the model's ``v_min``, ``v_max`` and ``num_bins``."""
+        support = self._categorical_loss().support
+        self.v_min, self.v_max = support.min_value, support.max_value
+        self.num_bins = support.num_bins
+        self._out_of_support.v_min, self._out_of_support.v_max = self.v_min, self.v_max
+        self.support_history.append(
+            (int(self.num_timesteps), self.v_min, self.v_max, self.num_bins)  # type: ignore[attr-defined]
+        )
+
+    def _grow_to(self, stats: list[float], logits: Any) -> list[float]:
+        """Grows an automatic support to cover a ``train()`` call's targets.
+
+        Returns the statistics for the monitor: the fraction outside is 0 where the grown
+        support covers the targets (nothing was clipped that stays clipped).
+
+        Args:
+            stats: :func:`~hlgauss_torch.sb3.common.target_range_stats`'s host values.
+            logits: A callable returning reference logits (called only to grow).
+        """
+        fraction, low, high = stats[0], stats[1], stats[2]
+        if not (self.auto_support and fraction > OUT_OF_SUPPORT_WARN_FRACTION):
+            return stats
+        if not (math.isfinite(low) and math.isfinite(high)):
+            return stats
+        grower = SupportGrower(self.max_bins)
+        loss = self._categorical_loss()
+        head, copies, optimizers = self._support_parts()
+        growth = grower.update(
+            loss,
+            head,
+            fraction=fraction,
+            low=low,
+            high=high,
+            optimizers=optimizers,
+            copies=copies,
+            logits=logits(),
+        )
+        if growth is not None:
+            self._support_values = loss.support.values.tolist()
+            self._support_changed()
+        if self.v_min <= low and high <= self.v_max:
+            return [0.0, *stats[1:]]
+        return stats
+
+    def _record_support(self) -> None:
+        """Logs ``train/support_min``, ``train/support_max`` and ``train/support_bins``."""
+        logger = self.logger  # type: ignore[attr-defined]
+        logger.record("train/support_min", self.v_min)
+        logger.record("train/support_max", self.v_max)
+        logger.record("train/support_bins", self.num_bins)
 
     @property
     def out_of_support(self) -> OutOfSupportMonitor | None:

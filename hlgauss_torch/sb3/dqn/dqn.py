@@ -14,6 +14,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from ... import functional as hf
+from ...heads import CategoricalHead
 from ...losses import C51Loss
 from ..common.minatar import maybe_register_minatar
 from ..common.out_of_support import target_range_stats
@@ -24,6 +25,7 @@ from ..common.support import (
     CategoricalAlgorithm,
     DQNLoss,
     resolve_support,
+    support_is_automatic,
 )
 from .policies import (
     CategoricalCnnPolicy,
@@ -115,22 +117,27 @@ class HLGaussDQN(CategoricalAlgorithm, DQN):
             class.
         env: Environment or its id; ids ``"MinAtar/..."`` are registered on the fly.
         loss: One of ``"hl_gauss"`` (default), ``"two_hot"``, ``"c51"``, ``"mse"``, ``"huber"``.
-        v_min: Lower end of the support in return units (default -10, the paper's Atari
-            setup). May be given here or in ``policy_kwargs``, not differently in both.
-        v_max: Upper end of the support (default 10). Same rules.
-        num_bins: Number of bins / atoms ``K >= 2`` (default 51). Same rules.
+        v_min: Lower end of the support in return units. May be given here or in
+            ``policy_kwargs``, not differently in both. Without ``v_min`` and ``v_max`` the
+            model picks and grows its support itself (automatic support, see
+            :class:`~hlgauss_torch.sb3.common.CategoricalAlgorithm`); with only one, the
+            other is the paper's Atari default (-10 or 10).
+        v_max: Upper end of the support. Same rules.
+        num_bins: Number of bins / atoms ``K >= 2`` (default 51); an automatic support
+            starts with these. Same rules.
         sigma: HL-Gauss standard deviation in return units; default ``sigma_ratio`` times the
             bin width ``(v_max - v_min) / num_bins``.
         sigma_ratio: ``sigma / bin_width`` (default 0.75, the paper's Table 4: mass on about
             6 bins). Only used by ``"hl_gauss"``.
         double_q: Select ``a*`` with the online network and evaluate it with the target network
             (van Hasselt et al. 2016). Default ``False`` (SB3's DQN); categorical losses only.
+        max_bins: The most bins an automatic support grows to (default ``5 * num_bins``).
 
     Raises:
         ValueError: For an unknown ``loss`` (naming the valid choices), ``v_min >= v_max``,
             ``num_bins < 2``, a non-positive ``sigma``/``sigma_ratio``, a support given
-            differently in ``policy_kwargs`` and as an argument, or ``double_q`` with a scalar
-            loss.
+            differently in ``policy_kwargs`` and as an argument, ``double_q`` with a scalar
+            loss, or a ``max_bins`` below ``num_bins``.
         TypeError: For a policy class that is not a ``CategoricalDQNPolicy``.
 
     References:
@@ -190,7 +197,9 @@ class HLGaussDQN(CategoricalAlgorithm, DQN):
         sigma: float | None = None,
         sigma_ratio: float = DEFAULT_SIGMA_RATIO,
         double_q: bool = False,
+        max_bins: int | None = None,
     ) -> None:
+        auto = support_is_automatic(policy_kwargs, v_min, v_max)
         kwargs, v_min_, v_max_, num_bins_ = resolve_support(policy_kwargs, v_min, v_max, num_bins)
         if double_q and loss in LOSSES and loss not in CATEGORICAL_LOSSES:
             raise ValueError(
@@ -234,6 +243,7 @@ class HLGaussDQN(CategoricalAlgorithm, DQN):
         self.sigma = sigma
         self.sigma_ratio = sigma_ratio
         self.double_q = bool(double_q)
+        self._init_support(auto, max_bins)
         if _init_setup_model:
             self._setup_model()
 
@@ -249,6 +259,7 @@ class HLGaussDQN(CategoricalAlgorithm, DQN):
             if self.loss == "huber":
                 return super().train(gradient_steps, batch_size)
             return self._train_mse(gradient_steps, batch_size)
+        self._pick_support(self._replay_rewards())
         self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
         # The diagnostics' inputs are kept (detached) and reduced in batches of steps, in a few
@@ -300,8 +311,25 @@ class HLGaussDQN(CategoricalAlgorithm, DQN):
         self.logger.record("train/target_min", target_stats[1])
         self.logger.record("train/target_max", target_stats[2])
         self.logger.record("train/q_entropy", q_entropy)
+        last_observations = replay_data.observations
+        with th.no_grad():
+            target_stats = self._grow_to(
+                target_stats, lambda: self.q_net.forward_logits(last_observations)
+            )
         self._out_of_support.update(target_stats, self.num_timesteps, self.logger)
+        self._record_support()
         return None
+
+    def _replay_rewards(self) -> np.ndarray:
+        """The rewards stored in the replay buffer so far, ``(n, n_envs)``."""
+        buffer = self.replay_buffer
+        assert buffer is not None
+        return buffer.rewards[: buffer.buffer_size if buffer.full else buffer.pos]
+
+    def _support_parts(
+        self,
+    ) -> tuple[CategoricalHead, list[nn.Module], list[th.optim.Optimizer]]:
+        return self.q_net.head, [self.q_net_target.head], [self.policy.optimizer]
 
     def _train_mse(self, gradient_steps: int, batch_size: int = 100) -> None:
         """SB3's ``DQN.train`` with the squared error in place of the Huber loss.

@@ -12,8 +12,10 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import explained_variance
 from stable_baselines3.ppo import PPO
+from torch import nn
 
 from ... import functional as F
+from ...heads import CategoricalHead
 from ...losses import HLGaussLoss
 from ..common.minatar import maybe_register_minatar
 from ..common.support import (
@@ -21,6 +23,7 @@ from ..common.support import (
     CategoricalAlgorithm,
     make_loss,
     resolve_support,
+    support_is_automatic,
 )
 from .policies import (
     CategoricalActorCriticCnnPolicy,
@@ -80,17 +83,23 @@ class HLGaussPPO(CategoricalAlgorithm, PPO):
             of at least 36x36, :class:`~hlgauss_torch.sb3.MinAtarCNN` for smaller ones),
             ``"MultiInputPolicy"`` or a policy class.
         env: Environment or its id; ids ``"MinAtar/..."`` are registered on the fly.
-        v_min: Lower end of the value support in return units (default -10). May be given
-            here or in ``policy_kwargs``, not differently in both.
-        v_max: Upper end (default 10). Same rules.
-        num_bins: Number of bins ``K >= 2`` (default 51). Same rules.
+        v_min: Lower end of the value support in return units. May be given here or in
+            ``policy_kwargs``, not differently in both. Without ``v_min`` and ``v_max`` the
+            model picks and grows its support itself (automatic support, see
+            :class:`~hlgauss_torch.sb3.common.CategoricalAlgorithm`); with only one, the
+            other is -10 or 10.
+        v_max: Upper end. Same rules.
+        num_bins: Number of bins ``K >= 2`` (default 51); an automatic support starts with
+            these. Same rules.
         sigma: HL-Gauss standard deviation in return units; default ``sigma_ratio`` times the
             bin width.
         sigma_ratio: ``sigma / bin_width`` (default 0.75, the paper's Table 4).
+        max_bins: The most bins an automatic support grows to (default ``5 * num_bins``).
 
     Raises:
         ValueError: At construction for ``v_min >= v_max``, ``num_bins < 2``, a non-positive
-            ``sigma``/``sigma_ratio`` or conflicting support arguments.
+            ``sigma``/``sigma_ratio``, conflicting support arguments or a ``max_bins`` below
+            ``num_bins``.
 
     References:
         Farebrother et al. 2024, "Stop Regressing: Training Value Functions via Classification
@@ -146,7 +155,9 @@ class HLGaussPPO(CategoricalAlgorithm, PPO):
         num_bins: int | None = None,
         sigma: float | None = None,
         sigma_ratio: float = DEFAULT_SIGMA_RATIO,
+        max_bins: int | None = None,
     ) -> None:
+        auto = support_is_automatic(policy_kwargs, v_min, v_max)
         kwargs, v_min_, v_max_, num_bins_ = resolve_support(policy_kwargs, v_min, v_max, num_bins)
         if isinstance(clip_range_vf, (int, float)) and not clip_range_vf > 0:
             raise ValueError(
@@ -187,6 +198,7 @@ class HLGaussPPO(CategoricalAlgorithm, PPO):
         self.num_bins = num_bins_
         self.sigma = sigma
         self.sigma_ratio = sigma_ratio
+        self._init_support(auto, max_bins)
         if _init_setup_model:
             self._setup_model()
 
@@ -210,6 +222,7 @@ class HLGaussPPO(CategoricalAlgorithm, PPO):
         the value loss (``clip_range_vf`` masks samples out of it) and the statistics summed on
         the device and synced once per call.
         """
+        self._support_for_returns()
         self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
         clip_range = self.clip_range(self._current_progress_remaining)  # type: ignore[operator]
@@ -321,7 +334,10 @@ class HLGaussPPO(CategoricalAlgorithm, PPO):
         self.logger.record("train/target_min", target_stats[1])
         self.logger.record("train/target_max", target_stats[2])
         self.logger.record("train/value_entropy", v_entropy)
+        if self.auto_support and self.v_min <= target_stats[1] and target_stats[2] <= self.v_max:
+            target_stats[0] = 0.0  # grown before training: nothing was clipped
         self._out_of_support.update(target_stats, self.num_timesteps, self.logger)
+        self._record_support()
         if hasattr(self.policy, "log_std"):
             self.logger.record("train/std", th.exp(self.policy.log_std).mean().item())
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
@@ -329,6 +345,37 @@ class HLGaussPPO(CategoricalAlgorithm, PPO):
         if clip_range_vf is not None:
             self.logger.record("train/clip_range_vf", clip_range_vf)
             self.logger.record("train/value_clip_fraction", vf_clip_frac)
+
+    def _support_for_returns(self) -> None:
+        """Picks an automatic support from the first rollout, then grows it to the returns.
+
+        The returns are known before the value head trains on them, so they never clip while
+        the support is below its cap.
+        """
+        if not self.auto_support:
+            return
+        buffer = self.rollout_buffer
+        self._pick_support(buffer.rewards)
+        returns = buffer.returns[np.isfinite(buffer.returns)]
+        if not returns.size:
+            return
+        outside = float(((returns < self.v_min) | (returns > self.v_max)).mean())
+        stats = [outside, float(returns.min()), float(returns.max())]
+        with th.no_grad():
+            self._grow_to(stats, self._value_logits_sample)
+
+    def _value_logits_sample(self) -> th.Tensor | None:
+        """Value logits of up to 256 of the rollout's observations (``None`` for dicts)."""
+        observations = self.rollout_buffer.observations
+        if isinstance(observations, dict):
+            return None
+        flat = observations.reshape(-1, *observations.shape[2:])[:256]
+        return self.policy.forward_value_logits(th.as_tensor(flat, device=self.device))
+
+    def _support_parts(
+        self,
+    ) -> tuple[CategoricalHead, list[nn.Module], list[th.optim.Optimizer]]:
+        return self.policy.value_net, [], [self.policy.optimizer]
 
     def _return_stats(self) -> list[float]:
         """Range of the rollout's returns and of its rewards' return bounds (host arrays).

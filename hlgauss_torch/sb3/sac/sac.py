@@ -11,14 +11,17 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.sac import SAC
+from torch import nn
 
 from ... import functional as F
+from ...heads import CategoricalHead
 from ..common.out_of_support import target_range_stats
 from ..common.support import (
     DEFAULT_SIGMA_RATIO,
     CategoricalAlgorithm,
     check_policy,
     resolve_support,
+    support_is_automatic,
 )
 from .policies import (
     CategoricalContinuousCritic,
@@ -56,17 +59,21 @@ class HLGaussSAC(CategoricalAlgorithm, SAC):
     Args:
         policy: ``"MlpPolicy"``, ``"CnnPolicy"``, ``"MultiInputPolicy"`` or a policy class.
         env, learning_rate, ...: As in SB3's ``SAC``, same defaults.
-        v_min: Lower end of the support in return units (default -10); here or in
-            ``policy_kwargs``.
-        v_max: Upper end (default 10).
-        num_bins: Number of bins ``K >= 2`` (default 51).
+        v_min: Lower end of the support in return units; here or in ``policy_kwargs``.
+            Without ``v_min`` and ``v_max`` the model picks and grows its support itself
+            (automatic support, see :class:`~hlgauss_torch.sb3.common.CategoricalAlgorithm`);
+            with only one, the other is -10 or 10.
+        v_max: Upper end.
+        num_bins: Number of bins ``K >= 2`` (default 51); an automatic support starts with
+            these.
         sigma: HL-Gauss standard deviation in return units (default ``sigma_ratio`` bins).
         sigma_ratio: ``sigma / bin_width`` (default 0.75).
+        max_bins: The most bins an automatic support grows to (default ``5 * num_bins``).
 
     Raises:
         ValueError: At construction for ``v_min >= v_max``, ``num_bins < 2``, a non-positive
-            ``sigma``/``sigma_ratio`` or a support given differently in ``policy_kwargs`` and
-            as an argument.
+            ``sigma``/``sigma_ratio``, a support given differently in ``policy_kwargs`` and
+            as an argument, or a ``max_bins`` below ``num_bins``.
         TypeError: For a policy class that is not a ``CategoricalSACPolicy``.
 
     References:
@@ -134,7 +141,9 @@ class HLGaussSAC(CategoricalAlgorithm, SAC):
         num_bins: int | None = None,
         sigma: float | None = None,
         sigma_ratio: float = DEFAULT_SIGMA_RATIO,
+        max_bins: int | None = None,
     ) -> None:
+        auto = support_is_automatic(policy_kwargs, v_min, v_max)
         kwargs, v_min_, v_max_, num_bins_ = resolve_support(policy_kwargs, v_min, v_max, num_bins)
         super().__init__(
             policy,
@@ -171,6 +180,7 @@ class HLGaussSAC(CategoricalAlgorithm, SAC):
         self.num_bins = num_bins_
         self.sigma = sigma
         self.sigma_ratio = sigma_ratio
+        self._init_support(auto, max_bins)
         if _init_setup_model:
             self._setup_model()
 
@@ -184,6 +194,9 @@ class HLGaussSAC(CategoricalAlgorithm, SAC):
         Follows stable-baselines3 2.9.2's ``SAC.train``, with the HL-Gauss cross-entropy of
         each critic as the critic loss and the statistics synced once per call.
         """
+        replay = self.replay_buffer
+        assert replay is not None
+        self._pick_support(replay.rewards[: replay.buffer_size if replay.full else replay.pos])
         self.policy.set_training_mode(True)
         optimizers = [self.actor.optimizer, self.critic.optimizer]
         if self.ent_coef_optimizer is not None:
@@ -292,7 +305,20 @@ class HLGaussSAC(CategoricalAlgorithm, SAC):
         self.logger.record("train/q_entropy", q_entropy)
         if self.ent_coef_optimizer is not None:
             self.logger.record("train/ent_coef_loss", ent_loss)
+        last = replay_data
+        with th.no_grad():
+            range_stats = self._grow_to(
+                range_stats,
+                lambda: list(self.critic.forward_logits(last.observations, last.actions)),
+            )
         self._out_of_support.update(range_stats, self.num_timesteps, self.logger)
+        self._record_support()
+
+    def _support_parts(
+        self,
+    ) -> tuple[CategoricalHead, list[nn.Module], list[th.optim.Optimizer]]:
+        heads = self.critic.heads
+        return heads[0], [*heads[1:], *self.critic_target.heads], [self.critic.optimizer]
 
     def learn(
         self: SelfHLGaussSAC,
