@@ -655,6 +655,14 @@ class Support:
         """``(K + 1,)`` edges in the support's uniform space (a copy); ``None`` when uniform.
 
         ``None`` as well for a support of centres, whose targets do not use it.
+
+        Examples:
+            >>> Support.from_edges([0.0, 1.0, 3.0, 7.0]).grid
+            tensor([0., 1., 2., 3.])
+            >>> Support.symexp(4, kind="edges").grid
+            tensor([-20., -10.,   0.,  10.,  20.])
+            >>> Support.uniform(0.0, 1.0, 4).grid is None
+            True
         """
         return None if self._grid is None else self._grid.clone()
 
@@ -672,6 +680,11 @@ class Support:
 
         Raises:
             ValueError: For a support without a grid (uniform, or of centres).
+
+        Examples:
+            >>> s = Support.from_edges([0.0, 1.0, 3.0])
+            >>> s.grid_on("cpu", torch.float64)
+            tensor([0., 1., 2.], dtype=torch.float64)
         """
         if self._grid is None:
             raise ValueError(f"{self!r} has no grid: its bins are uniform already")

@@ -284,3 +284,15 @@ def test_symexp_two_hot_trains_at_any_scale() -> None:
             opt.step()
         pred = head.value_from_logits(head(x[:1])).item()
         assert pred == pytest.approx(3.0 * scale, rel=0.05)
+
+
+def test_scale_free_losses_compile_without_graph_breaks() -> None:
+    loss_fn = HLGaussLoss.symexp(101)
+    logits = torch.randn(8, 101, requires_grad=True)
+    y = torch.randn(8) * 100
+
+    def step(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        return loss_fn(x, t) + loss_fn.value_from_logits(x).sum()
+
+    got = torch.compile(step, fullgraph=True)(logits, y)
+    torch.testing.assert_close(got, step(logits, y), rtol=1e-5, atol=1e-3)
