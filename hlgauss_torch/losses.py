@@ -194,8 +194,11 @@ class HLGaussLoss(_CategoricalLoss):
     uniform grid ``u_i = f(e_i)`` and ``sigma`` is in that space's units, so that the
     target's mass lies on about six bins wherever ``y`` is (see
     :func:`hlgauss_torch.functional.hl_gauss_loss` for the maths). The readout stays
-    ``sum_i p_i c_i`` at the bin centres in value units, which on strongly non-uniform bins
-    reads a target out with a bias of a fraction of its bin's width.
+    ``sum_i p_i c_i`` at the bin centres in value units, which is not the target's own value
+    there: a Gaussian in symlog space has a mean in value units further from 0 than its
+    centre (Jensen), so on symlog bins (``sigma_ratio = 0.75``) the readout of a target is
+    about 1 % of ``1 + |y|`` (0.08 of its bin's width) too large in magnitude, away from the
+    ends. :meth:`TwoHotLoss.symexp` reads its targets out exactly.
 
     ``sigma`` is saved in ``state_dict`` (as extra state) with the edges, and restored by
     ``load_state_dict``. Assigning a new support keeps ``sigma`` in value units.

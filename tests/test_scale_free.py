@@ -296,3 +296,13 @@ def test_scale_free_losses_compile_without_graph_breaks() -> None:
 
     got = torch.compile(step, fullgraph=True)(logits, y)
     torch.testing.assert_close(got, step(logits, y), rtol=1e-5, atol=1e-3)
+
+
+def test_symlog_hl_gauss_readout_bias_is_as_documented() -> None:
+    # about 1 % of 1 + |y| too large in magnitude (the Gaussian lives in symlog space)
+    loss_fn = HLGaussLoss(edges=Support.from_transform(-3000.0, 3000.0, 101, SymlogTransform()))
+    y = torch.linspace(-1000.0, 1000.0, 2001)
+    err = loss_fn.transform_from_probs(loss_fn.transform_to_probs(y)) - y
+    rel = err.abs() / (1 + y.abs())
+    assert rel.max() < 0.012
+    assert (err * y.sign() >= -1e-3 * (1 + y.abs())).all()  # outwards, not inwards
