@@ -11,6 +11,8 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.vec_env import SubprocVecEnv
 
 from hlgauss_torch.growth import support_from_rewards
 from hlgauss_torch.sb3 import HLGaussDQN, HLGaussPPO, HLGaussSAC, OutOfSupportWarning
@@ -88,6 +90,16 @@ def test_a_finite_reward_range_sets_the_support_at_construction() -> None:
     assert model.support_history == [(0, model.v_min, model.v_max, 51)]
     model.learn(80)  # not picked again from the rollout
     assert len(model.support_history) == 1
+
+
+def test_subprocess_environments_without_a_reward_range_work() -> None:
+    env = make_vec_env("CartPole-v1", n_envs=2, vec_env_cls=SubprocVecEnv)
+    try:
+        model = dqn(env)  # asking the workers for a missing reward_range killed them
+        model.learn(80)
+        assert (model.v_min, model.v_max) == pytest.approx(support_from_rewards(1.0, 1.0, 0.99, 51))
+    finally:
+        env.close()
 
 
 def test_an_explicit_support_is_kept_and_warned_about() -> None:

@@ -304,7 +304,9 @@ class CategoricalAlgorithm:
         env = getattr(self, "env", None)
         if env is None:
             return None
-        try:
+        try:  # has_attr first: a SubprocVecEnv worker asked for a missing attribute dies
+            if not env.has_attr("reward_range"):
+                return None
             ranges = env.get_attr("reward_range")
         except AttributeError:
             return None
