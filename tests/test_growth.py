@@ -544,7 +544,9 @@ def test_growth_at_a_fixed_step_agrees_with_the_run_started_grown(
     torch.testing.assert_close(va, vb, rtol=0, atol=tol * scale)
     if tol < 1e-4:
         for pa, pb in zip(net_a[0].parameters(), net_b[0].parameters()):
-            torch.testing.assert_close(pa, pb, rtol=0, atol=10 * tol * float(pb.detach().abs().max()))
+            torch.testing.assert_close(
+                pa, pb, rtol=0, atol=10 * tol * float(pb.detach().abs().max())
+            )
 
 
 # ------------------------------------------------------------------------------------------
