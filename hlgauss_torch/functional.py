@@ -223,6 +223,7 @@ def hl_gauss_loss(
     check_choice("reduction", reduction, REDUCTIONS)
     check_choice("out_of_range", out_of_range, OUT_OF_RANGE)
     check_choice("nan_policy", nan_policy, NAN_POLICIES)
+    check_support_device(logits, edges, "edges", "logits")  # before any read of the edges
     if support is None:
         min_width, uniform = edges_min_width(edges), None
     else:

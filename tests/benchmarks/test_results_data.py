@@ -18,6 +18,13 @@ from _helpers import ROOT
 from benchmarks import _common, report
 
 
+@pytest.fixture(autouse=True)
+def _full_size(monkeypatch: pytest.MonkeyPatch) -> None:
+    """These tests read and write full-size results: CI's ``HLGAUSS_QUICK=1`` would send the
+    stores and summaries to their ``*_quick`` twins."""
+    monkeypatch.delenv("HLGAUSS_QUICK", raising=False)
+
+
 @pytest.fixture
 def results(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
     """An empty results folder in place of ``benchmarks/results``."""
