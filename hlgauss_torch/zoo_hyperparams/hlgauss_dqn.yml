@@ -5,7 +5,7 @@
 # policy_kwargs sampled by `-optimize` leave it alone.
 
 # rl-zoo3's tuned DQN settings (its dqn.yml), as hlgauss_torch.sb3.cartpole_dqn_kwargs()
-# returns them (tests/test_zoo.py checks that they agree), on the support (0, 100) that
+# returns them (tests/repo/test_zoo.py checks that they agree), on the support (0, 100) that
 # return_range(0, 1, 0.99) gives for rewards of 1.
 CartPole-v1:
   n_timesteps: !!float 5e4
@@ -29,7 +29,7 @@ CartPole-v1:
 # MinAtar (pip install minatar; "MinAtar/..." ids are registered by HLGaussDQN): the values
 # of hlgauss_torch.sb3.minatar_dqn_kwargs(), the recommended MinAtar agent (at this scale
 # MSE at Adam 1e-3; HL-Gauss at its own best, 3e-3, was level with it, not better: see
-# benchmarks/README.md), kept in sync with it by tests/test_zoo.py, with "CnnPolicy"
+# benchmarks/README.md), kept in sync with it by tests/repo/test_zoo.py, with "CnnPolicy"
 # (MinAtarCNN) and the paper's [-10, 10] support; 5M steps as in MinAtar's paper.
 # HL-Gauss's best recipe is the same with loss hl_gauss and learning_rate 3e-3
 # (minatar_dqn_kwargs("hl_gauss")).

@@ -7,7 +7,7 @@ training schedule, the loss, the support (``v_min``, ``v_max``, ``num_bins``) an
 ``tuned=False`` gives the same schedule and support for every loss with the library's
 default loss settings: what like-for-like comparisons between losses start from. The
 measurements behind each choice are in ``benchmarks/README.md``. The rl-zoo3 files in
-``hlgauss_torch/zoo_hyperparams/`` hold the same values (``tests/test_zoo.py`` checks them).
+``hlgauss_torch/zoo_hyperparams/`` hold the same values (``tests/repo/test_zoo.py`` checks them).
 """
 
 from __future__ import annotations

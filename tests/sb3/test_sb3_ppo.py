@@ -9,12 +9,12 @@ import torch as th
 
 pytest.importorskip("stable_baselines3")
 
+from _sb3_common import DictEnv, collecting_logger
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
-from test_sb3_common import DictEnv, collecting_logger
 
 from hlgauss_torch import CategoricalHead, HLGaussLoss
 from hlgauss_torch.sb3 import (

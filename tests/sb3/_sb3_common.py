@@ -1,4 +1,4 @@
-"""Shared helpers for the SB3 tests (not a test module: collected but contains no tests)."""
+"""Helpers shared by the SB3 tests: a Dict-observation environment and a logger that collects."""
 
 from __future__ import annotations
 

@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from _helpers import backend_independent
 
 from hlgauss_torch import (
     CategoricalHead,
@@ -74,6 +75,7 @@ def test_transformed_edges_put_the_mass_on_about_six_bins(support: Support) -> N
         torch.testing.assert_close(got, ref, rtol=2e-5, atol=2e-5)
 
 
+@backend_independent
 def test_plain_transformed_edges_no_longer_smear_a_target_near_zero() -> None:
     # the edges as a tensor (no transform remembered): the piecewise-linear map through them
     edges = transformed_edges(-3000.0, 3000.0, 101, SymlogTransform())
@@ -81,6 +83,7 @@ def test_plain_transformed_edges_no_longer_smear_a_target_near_zero() -> None:
     assert (_top6(p) >= 0.99).all(), _top6(p).min()
 
 
+@backend_independent
 def test_arbitrary_edges_put_the_mass_on_about_six_bins() -> None:
     g = torch.Generator().manual_seed(0)
     widths = torch.rand(80, generator=g, dtype=torch.float64) ** 4 * 50 + 1e-3
@@ -93,6 +96,7 @@ def test_arbitrary_edges_put_the_mass_on_about_six_bins() -> None:
     assert loss_fn.sigma == pytest.approx(0.75)  # in bins
 
 
+@backend_independent
 def test_symlog_target_is_the_gaussian_in_symlog_space() -> None:
     support = Support.from_transform(-3000.0, 3000.0, 51, SymlogTransform(), dtype=torch.float64)
     loss_fn = HLGaussLoss(edges=support, sigma_ratio=0.75)
@@ -120,6 +124,7 @@ def test_non_uniform_loss_is_finite_for_every_target(out_of_range: str) -> None:
         HLGaussLoss.symexp(101)(torch.zeros(1, 101), torch.tensor([float("nan")]))
 
 
+@backend_independent
 def test_uniform_space_of_a_support() -> None:
     s = Support.from_edges([0.0, 1.0, 3.0])
     assert s.grid is not None and s.grid.tolist() == [0.0, 1.0, 2.0] and s.grid_width == 1.0
@@ -135,6 +140,7 @@ def test_uniform_space_of_a_support() -> None:
     assert t.to_grid(t.edges).tolist() == pytest.approx(t.grid.tolist(), abs=1e-6)
 
 
+@backend_independent
 def test_transform_is_checked_and_kept() -> None:
     with pytest.raises(ValueError, match="not uniform in SymlogTransform"):
         Support.from_edges([0.0, 1.0, 2.0, 3.0], transform=SymlogTransform())
@@ -171,6 +177,7 @@ DREAMER_FIXTURES = [
 ]
 
 
+@backend_independent
 def test_symexp_support_is_dreamers_bins() -> None:
     s = Support.symexp(255)
     c = s.centers.double()

@@ -158,7 +158,7 @@ def test_sb3_original_is_unchanged(
     assert source_hash(_sb3_method(path, name)) == expected, (
         f"SB3's {sb3_name} changed since {FOLLOWED_VERSION} (installed: "
         f"{stable_baselines3.__version__}): re-read it and update {ours}.{method}, then the "
-        f"hash in tests/test_sb3_upstream.py and the version its docstring names"
+        f"hash in tests/sb3/test_sb3_upstream.py and the version its docstring names"
     )
 
 

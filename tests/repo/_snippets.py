@@ -13,7 +13,8 @@ import difflib
 import re
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
+
+from _helpers import ROOT
 
 _FENCE = re.compile(r"^```(\w+)\n(.*?)^```", re.S | re.M)
 _HEADING = re.compile(r"^#+ +(.+?)\s*$", re.M)
@@ -108,7 +109,6 @@ def code_lines(code: str) -> int:
     return sum(1 for x in code.splitlines() if x.strip())
 
 
-ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
 
 #: each README block's budget made small for the tests: heading -> (text, what runs instead);
@@ -139,7 +139,7 @@ def _shrink(block: Block) -> Callable[[str], str]:
         if old not in block.code:
             raise AssertionError(
                 f"README.md line {block.line} ({block.title!r}) no longer contains {old!r}: "
-                "update SMALL_BUDGETS in tests/_snippets.py"
+                "update SMALL_BUDGETS in tests/repo/_snippets.py"
             )
 
     def shrink(code: str) -> str:

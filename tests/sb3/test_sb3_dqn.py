@@ -13,13 +13,14 @@ from gymnasium import spaces
 
 pytest.importorskip("stable_baselines3")
 
+from _helpers import HostSyncCounter
+from _sb3_common import DictEnv, collecting_logger
 from stable_baselines3 import DQN
 from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.dqn.policies import QNetwork
-from test_sb3_common import DictEnv, collecting_logger
 
 from hlgauss_torch import C51Loss, CategoricalHead, HLGaussLoss, TwoHotLoss
 from hlgauss_torch import functional as F
@@ -405,30 +406,21 @@ def test_terminal_targets_are_rewards() -> None:
     th.testing.assert_close(got, ref)
 
 
-def test_no_host_sync_per_gradient_step(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Counts tensor-to-host conversions made from hlgauss_torch code during train().
+def test_no_host_sync_per_gradient_step() -> None:
+    """Counts the host reads (``_helpers.HOST_READS``) made from hlgauss_torch's code during
+    train(): one a call (its logging), none a gradient step.
 
     The native kernels' code is left out: it runs on CPU tensors only, where reading a scalar
     (the upstream gradient) is no device sync.
     """
     model = tiny_dqn(loss="hl_gauss")
     model.learn(100)  # fill the buffer
-    counts = {"n": 0}
-    for name in ("item", "tolist", "__bool__", "__float__", "__int__", "cpu", "numpy"):
-        original = getattr(th.Tensor, name)
-
-        def wrapper(self: th.Tensor, *args: Any, _orig: Any = original, **kw: Any) -> Any:
-            caller = sys._getframe(1).f_code.co_filename
-            if "hlgauss_torch" in caller and f"{os.sep}native{os.sep}" not in caller:
-                counts["n"] += 1
-            return _orig(self, *args, **kw)
-
-        monkeypatch.setattr(th.Tensor, name, wrapper)
-    model.train(gradient_steps=2, batch_size=16)
-    few = counts["n"]
-    counts["n"] = 0
-    model.train(gradient_steps=20, batch_size=16)
-    assert counts["n"] == few <= 1
+    with HostSyncCounter() as syncs:
+        model.train(gradient_steps=2, batch_size=16)
+        few = syncs.count
+        syncs.reset()
+        model.train(gradient_steps=20, batch_size=16)
+    assert syncs.count == few <= 1, syncs.calls
 
 
 # ---------------------------------------------------------------------------------------------

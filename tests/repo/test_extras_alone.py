@@ -20,9 +20,9 @@ from pathlib import Path
 
 import pytest
 import torch
+from _helpers import ROOT
 from _snippets import readme_programs
 
-ROOT = Path(__file__).resolve().parents[1]
 pytestmark = [
     pytest.mark.slow,
     pytest.mark.skipif(

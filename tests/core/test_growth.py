@@ -20,6 +20,7 @@ from collections.abc import Callable, Iterator
 
 import pytest
 import torch
+from _helpers import backend_independent
 from torch import Tensor, nn
 
 from hlgauss_torch import (
@@ -183,6 +184,7 @@ def test_growth_keeps_predictions_losses_and_gradients(
     assert float(w_after[~rows].abs().max()) <= 1e-9 * float(net[1](net[0](x)).detach().abs().max())
 
 
+@backend_independent
 @pytest.mark.parametrize("kind", KINDS)
 def test_grown_support_is_the_old_one_with_bins_of_its_width_at_the_ends(kind: str) -> None:
     loss = make_loss(kind)
@@ -215,6 +217,7 @@ def test_head_follows_its_loss_and_keeps_its_layout() -> None:
     assert single(x).shape == (4, 26)
 
 
+@backend_independent
 def test_default_reference_is_the_bias() -> None:
     """Without ``logits``, the new rows sit ``log(n / max_prob)`` below the bias's logsumexp."""
     layer = nn.Linear(IN, A * K)
@@ -383,6 +386,7 @@ def test_an_ensemble_grows_with_one_bias_below_every_members_logits() -> None:
         grow_support(HLGaussLoss(LO, HI, K), nn.Linear(IN, K), above=1, logits=[])
 
 
+@backend_independent
 def test_hl_gauss_with_a_projection_of_its_centres_as_copy() -> None:
     loss = HLGaussLoss(LO, HI, K)
     projection = CategoricalProjection(centers=loss.centers)
@@ -554,6 +558,7 @@ def test_growth_at_a_fixed_step_agrees_with_the_run_started_grown(
 # ------------------------------------------------------------------------------------------
 
 
+@backend_independent
 def test_bins_to_cover_counts_whole_bins_plus_the_margin() -> None:
     loss = HLGaussLoss(0.0, 10.0, 10)
     assert bins_to_cover(loss, 0.0, 10.0) == (0, 0)
@@ -569,6 +574,7 @@ def test_bins_to_cover_counts_whole_bins_plus_the_margin() -> None:
         bins_to_cover(loss, 0.0, 1.0, margin=-1)
 
 
+@backend_independent
 def test_bins_to_cover_shares_a_cap_between_the_sides() -> None:
     loss = HLGaussLoss(0.0, 10.0, 10)
     assert bins_to_cover(loss, -3.0, 13.0, max_bins=16) == (3, 3)  # room for all
@@ -579,6 +585,7 @@ def test_bins_to_cover_shares_a_cap_between_the_sides() -> None:
         bins_to_cover(loss, 0.0, 1.0, max_bins=9)
 
 
+@backend_independent
 def test_support_from_rewards_pads_the_return_range() -> None:
     assert support_from_rewards(0.0, 1.0, 0.99, 51) == padded_range(0.0, 100.0, 51)
     lo, hi = support_from_rewards(-1.0, 1.0, 0.9, 21, horizon=10, n_sigma=0.0)
@@ -595,6 +602,7 @@ def test_support_from_rewards_pads_the_return_range() -> None:
 # ------------------------------------------------------------------------------------------
 
 
+@backend_independent
 def test_grower_grows_past_the_threshold_with_margin_and_min_step() -> None:
     loss, layer = HLGaussLoss(0.0, 10.0, 20), nn.Linear(IN, 20)  # bins 0.5 wide
     grower = SupportGrower(max_bins=100, threshold=0.05, margin=2, min_step=0.0)
@@ -609,6 +617,7 @@ def test_grower_grows_past_the_threshold_with_margin_and_min_step() -> None:
     assert not grower.capped and not stepped.capped
 
 
+@backend_independent
 def test_grower_stops_at_the_cap_and_says_so() -> None:
     loss, layer = TwoHotLoss(0.0, 10.0, 11), nn.Linear(IN, 11)  # centres 1 apart
     grower = SupportGrower(max_bins=15, margin=0, min_step=0.0)
@@ -621,6 +630,7 @@ def test_grower_stops_at_the_cap_and_says_so() -> None:
     assert not grower.capped
 
 
+@backend_independent
 def test_grower_refuses_a_cap_below_the_initial_bins_and_bad_settings() -> None:
     loss = HLGaussLoss(LO, HI, K)
     with pytest.raises(ValueError, match="max_bins=30 is below the support's 40 bins"):
@@ -676,6 +686,7 @@ def _unchanged(loss: nn.Module, layer: nn.Linear, edges: Tensor, weight: Tensor)
     assert torch.equal(loss.edges, edges) and layer.weight is weight
 
 
+@backend_independent
 def test_a_layer_whose_width_does_not_match_its_loss_is_refused() -> None:
     loss = HLGaussLoss(LO, HI, K)
     edges = loss.edges.clone()
@@ -695,6 +706,7 @@ def test_a_layer_whose_width_does_not_match_its_loss_is_refused() -> None:
     assert torch.equal(loss.edges, edges)
 
 
+@backend_independent
 def test_negative_or_non_integer_counts_are_refused() -> None:
     loss = HLGaussLoss(LO, HI, K)
     layer = nn.Linear(IN, K)
@@ -707,6 +719,7 @@ def test_negative_or_non_integer_counts_are_refused() -> None:
     assert loss.num_bins == K and layer.out_features == K
 
 
+@backend_independent
 @pytest.mark.parametrize("side", ["below", "above"])
 def test_a_non_uniform_support_is_refused(side: str) -> None:
     loss = HLGaussLoss(edges=[0.0, 1.0, 2.0, 4.0, 8.0])
@@ -719,6 +732,7 @@ def test_a_non_uniform_support_is_refused(side: str) -> None:
         grow_support(TwoHotLoss(centers=[0.0, 1.0, 3.0]), nn.Linear(IN, 3), above=1)
 
 
+@backend_independent
 def test_other_bad_input_is_refused_before_anything_changes() -> None:
     loss = HLGaussLoss(LO, HI, K)
     layer = nn.Linear(IN, A * K)
@@ -758,6 +772,7 @@ def test_optimizer_state_that_cannot_grow_is_refused_before_anything_changes() -
     _unchanged(loss, layer, edges, weight)
 
 
+@backend_independent
 def test_no_growth_changes_nothing() -> None:
     loss = TwoHotLoss(LO, HI, K)
     layer = nn.Linear(IN, K)

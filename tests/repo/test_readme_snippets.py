@@ -1,7 +1,7 @@
 """The README's code runs as shown, and its titles' counts match the code they describe.
 
 Every python block runs in a fresh interpreter with a small budget (``SMALL_BUDGETS`` in
-``tests/_snippets.py``); a block that shows a switch (``# was:``/``# new`` marks) also runs
+``tests/repo/_snippets.py``); a block that shows a switch (``# was:``/``# new`` marks) also runs
 as it was before the switch, and a title ``(N changed lines)`` is checked against the diff of
 the two. The README's commands for ``examples/05`` run with a small ``--steps``.
 """

@@ -9,11 +9,10 @@ import sys
 from pathlib import Path
 
 import pytest
+from _helpers import ROOT
 
 import hlgauss_torch
 from hlgauss_torch import functional, support, transforms
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def _public(module: object) -> list[tuple[str, object]]:

@@ -60,7 +60,7 @@ LEFT_OUT = {
 #: categorical head's support (its bin centres) included: the head refuses centres that are not
 #: increasing and ``HLGaussDQN`` refuses networks saved on another support, so these cases run
 #: ``HLGaussDQN`` with SB3's own network (``loss="huber"``). They still test its save, load and
-#: ``set_parameters``; the categorical network's round trips are tested in tests/test_sb3_*.py.
+#: ``set_parameters``; the categorical network's round trips are tested in tests/sb3/test_sb3_*.py.
 RANDOMISE_EVERY_STATE_ENTRY = (
     "test_her.py::test_save_load[False-HLGaussDQN]",
     "test_save_load.py::test_save_load[HLGaussDQN]",

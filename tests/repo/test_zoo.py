@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from _helpers import ROOT
 
 pytest.importorskip("stable_baselines3")
 pytest.importorskip("yaml")
@@ -178,7 +179,7 @@ def test_a_module_rl_zoo3_needs_but_lacks_is_named_with_the_extra(
 
 def test_the_zoo_extra_declares_what_rl_zoo3_imports_undeclared() -> None:
     tomllib = pytest.importorskip("tomllib")  # Python >= 3.11
-    with open(Path(__file__).resolve().parents[1] / "pyproject.toml", "rb") as f:
+    with open(ROOT / "pyproject.toml", "rb") as f:
         extra = tomllib.load(f)["project"]["optional-dependencies"]["zoo"]
     names = {req.split(">")[0].split("<")[0].split("=")[0].split("[")[0] for req in extra}
     assert {"requests", "seaborn", "scipy", "pygame", "rl_zoo3"} <= names, names

@@ -16,10 +16,10 @@ import sysconfig
 from pathlib import Path
 
 import pytest
+from _helpers import ROOT
 
 import hatch_build
 
-ROOT = Path(__file__).resolve().parents[1]
 pytestmark = [
     pytest.mark.slow,
     pytest.mark.skipif(
