@@ -83,6 +83,20 @@ def test_dqn_without_support_arguments_picks_its_support_from_the_first_rollout(
     assert logged["train/support_bins"] == 51
 
 
+@pytest.mark.parametrize("reward_range", [None, (-1.0, 1.0)])
+def test_a_picked_support_saves_and_loads_exactly(tmp_path: Path, reward_range: Any) -> None:
+    # the picked bounds are not float32 numbers: a loss rebuilt from the float32-rounded
+    # v_min/v_max differed in the last bits from the saved heads, and load refused the model
+    env = cartpole() if reward_range is None else cartpole(reward_range=reward_range)
+    model = dqn(env)
+    model.learn(80)
+    model.save(tmp_path / "m")
+    loaded = HLGaussDQN.load(tmp_path / "m")
+    obs = th.as_tensor(np.random.default_rng(0).normal(size=(5, 4)), dtype=th.float32)
+    assert th.equal(loaded.q_net(obs), model.q_net(obs))
+    assert th.equal(loaded._loss_fn.centers, model._loss_fn.centers)
+
+
 def test_a_finite_reward_range_sets_the_support_at_construction() -> None:
     model = dqn(cartpole(reward_range=(-1.0, 1.0)))
     expected = support_from_rewards(-1.0, 1.0, 0.99, 51)

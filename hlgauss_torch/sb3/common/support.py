@@ -331,6 +331,10 @@ class CategoricalAlgorithm:
         support = self._categorical_loss().support
         for head in self._support_heads():
             head.support = support
+        # the exact bins, saved with the model: v_min/v_max read back from the support are
+        # rounded to its float32 buffers, and a loss rebuilt from them would differ in the
+        # last bits from the heads it is loaded with
+        self._support_values = support.values.tolist()
         self._support_changed()
 
     def _pick_support(self, rewards: np.ndarray) -> None:
