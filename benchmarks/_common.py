@@ -14,10 +14,15 @@ from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import Any, TypeVar
 
+import numpy as np
 import torch
 
 RESULTS = Path(__file__).parent / "results"
 T = TypeVar("T")
+
+
+#: the width, in environment steps, of the windows a learning curve is averaged over
+WINDOW = 5_000
 
 
 def quick_mode(argv_quick: bool = False) -> bool:
@@ -298,3 +303,31 @@ def cpu_peak_bytes(step: Callable[[], None]) -> int:
         cur += size
         peak = max(peak, cur)
     return peak
+
+
+def window_curve(
+    returns: list[float], ends: list[int], steps: int, window: int = WINDOW
+) -> np.ndarray:
+    """Mean return of the episodes ending in each ``window``-step window, over env steps.
+
+    A window in which no episode ends carries the previous window's value (0 before the
+    first episode ends), so every window weighs the same whatever the episodes' lengths.
+    """
+    n = max(1, steps // window)
+    out = np.zeros(n)
+    r, e = np.asarray(returns, dtype=float), np.asarray(ends)
+    prev = 0.0
+    for i in range(n):
+        sel = (e > i * window) & (e <= (i + 1) * window)
+        prev = float(r[sel].mean()) if sel.any() else prev
+        out[i] = prev
+    return out
+
+
+def family(game: str) -> str:
+    """The benchmark family a game belongs to: ``MinAtar`` or ``classic control``.
+
+    Effects are averaged within a family only: a CartPole return and a MinAtar return are not
+    on one scale, and one family's result must not hide the other's.
+    """
+    return game.split("/")[0] if "/" in game else "classic control"

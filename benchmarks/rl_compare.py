@@ -30,7 +30,14 @@ from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
-from benchmarks._common import RawStore, environment, quick_mode, run_pool, write_outputs
+from benchmarks._common import (
+    RawStore,
+    environment,
+    quick_mode,
+    run_pool,
+    window_curve,
+    write_outputs,
+)
 from benchmarks.stats import iqm, probability_of_improvement, stratified_bootstrap_ci
 from hlgauss_torch.sb3 import cartpole_dqn_kwargs, minatar_dqn_kwargs
 
@@ -135,9 +142,8 @@ def run_one(job: tuple[str, str, int, bool]) -> tuple[str, dict[str, Any]]:
 
 def area(returns: list[float], ends: list[int], steps: int) -> float:
     """Area under the learning curve over environment steps: the mean over ``WINDOW``-step
-    windows of the mean return of the episodes ending in each (``rl_diagnose.window_curve``),
+    windows of the mean return of the episodes ending in each (``_common.window_curve``),
     so the many short episodes of early exploration weigh no more than the later ones."""
-    from benchmarks.rl_diagnose import window_curve
 
     return float(window_curve(returns, ends, steps, WINDOW if steps >= 10 * WINDOW else 500).mean())
 

@@ -37,14 +37,22 @@ from typing import TYPE_CHECKING, Any, SupportsFloat, cast
 import gymnasium as gym
 import numpy as np
 
-from benchmarks._common import RawStore, environment, quick_mode, run_pool, write_outputs
+from benchmarks._common import (
+    WINDOW,
+    RawStore,
+    environment,
+    family,
+    quick_mode,
+    run_pool,
+    window_curve,
+    write_outputs,
+)
 
 if TYPE_CHECKING:
     from benchmarks._ablation_dqn import DQNLoss
     from hlgauss_torch.sb3 import HLGaussDQN
 
 GAMES = ("MinAtar/SpaceInvaders-v1", "MinAtar/Breakout-v1")
-WINDOW = 5_000
 DIAG_EVERY = 2_500
 FULL_STEPS = 50_000
 QUICK_STEPS = 1_500
@@ -163,25 +171,6 @@ class NoisyReward(gym.RewardWrapper):
 
     def reward(self, reward: SupportsFloat) -> float:
         return float(reward) + float(self.rng.uniform(-self.scale / 2, self.scale / 2))
-
-
-def window_curve(
-    returns: list[float], ends: list[int], steps: int, window: int = WINDOW
-) -> np.ndarray:
-    """Mean return of the episodes ending in each ``window``-step window, over env steps.
-
-    A window in which no episode ends carries the previous window's value (0 before the
-    first episode ends), so every window weighs the same whatever the episodes' lengths.
-    """
-    n = max(1, steps // window)
-    out = np.zeros(n)
-    r, e = np.asarray(returns, dtype=float), np.asarray(ends)
-    prev = 0.0
-    for i in range(n):
-        sel = (e > i * window) & (e <= (i + 1) * window)
-        prev = float(r[sel].mean()) if sel.any() else prev
-        out[i] = prev
-    return out
 
 
 def learning_record(
@@ -426,15 +415,6 @@ def summarise(
             "",
         ]
     return {"per_game": per, "effects": effects}, "\n".join(lines)
-
-
-def family(game: str) -> str:
-    """The benchmark family a game belongs to: ``MinAtar`` or ``classic control``.
-
-    Effects are averaged within a family only: a CartPole return and a MinAtar return are not
-    on one scale, and one family's result must not hide the other's.
-    """
-    return game.split("/")[0] if "/" in game else "classic control"
 
 
 def _effect_table(
